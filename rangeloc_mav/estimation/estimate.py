@@ -1,0 +1,28 @@
+"""The target estimate handed from the estimator to guidance and logs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """Target state in local NED at `time_s` (the sender's clock).
+
+    covariance is the 4x4 covariance of [north, east, v_north, v_east].
+    healthy: the filter's numbers are sane; converged: position 1-sigma below the configured radius.
+    """
+
+    time_s: float
+    position: tuple[float, float]
+    velocity: tuple[float, float]
+    covariance: np.ndarray
+    healthy: bool = True
+    converged: bool = False
+
+    @property
+    def position_sigma_m(self) -> float:
+        """sqrt(trace of the position block): a 1-sigma radius, m."""
+        return float(np.sqrt(max(self.covariance[0, 0] + self.covariance[1, 1], 0.0)))
