@@ -1,0 +1,177 @@
+"""Range-only EKF for a constant-velocity target, on filterpy's ExtendedKalmanFilter.
+
+State x = [north, east, v_north, v_east] of the target (local NED, m and m/s).
+filterpy's `ExtendedKalmanFilter` holds the state (x, P, F, Q, R, y, S, SI, K, x_prior,
+P_prior, x_post, P_post keep their filterpy meaning), but the 4x4 algebra is written out
+here: filterpy's generic `predict()`/`update()` rebuild F and H, invert a 1x1 S with
+`linalg.inv` and call Python callbacks for h and H, about 2x slower (see
+benchmarks/bench_ekf.py). The equations are the same ones filterpy implements, and
+tests/test_estimator.py checks the two agree to 1e-9.
+
+Equations (numbered for the comments below; CWNA model, Bar-Shalom, Li & Kirubarajan,
+"Estimation with Applications to Tracking and Navigation", 2001, sec. 6.2.2):
+
+    (1)  F  = [[I, dt I], [0, I]]
+    (2)  Q  = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]
+    (3)  x- = F x
+    (4)  P- = F P F^T + Q
+    (5)  h(x) = |p_obs - p_target|,   H = dh/dx = [(p_target - p_obs)^T / h, 0, 0]
+    (6)  y  = z - h(x-)
+    (7)  S  = H P- H^T + R,           R = sigma^2
+    (8)  NIS = y^2 / S;  gate: NIS <= chi2_1^{-1}(gate_probability)
+    (9)  K  = P- H^T / S
+    (10) x+ = x- + K y
+    (11) P+ = (I - K H) P- (I - K H)^T + K R K^T        (Joseph form, stays SPD)
+    (12) log-likelihood = -1/2 (NIS + ln(2 pi S))
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+_LN_2PI = math.log(2.0 * math.pi)
+# Position variance below this (m^2) means the covariance collapsed: the filter would
+# ignore every future range. 1e-8 m^2 is (0.1 mm)^2, far below any real range sensor.
+_MIN_POSITION_VARIANCE = 1e-8
+
+
+def chi2_1_quantile(p: float) -> float:
+    """Quantile p of chi-square with 1 dof: a squared standard normal, so ((Phi^-1((1+p)/2))^2."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {p}")
+    return NormalDist().inv_cdf(0.5 * (1.0 + p)) ** 2
+
+
+def process_noise(q: float, dt: float) -> np.ndarray:
+    """Eq. (2): discretised continuous white-noise acceleration, spectral density q (m^2/s^3)."""
+    a, b, c = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
+    return np.array([[a, 0.0, b, 0.0], [0.0, a, 0.0, b], [b, 0.0, c, 0.0], [0.0, b, 0.0, c]])
+
+
+def transition(dt: float) -> np.ndarray:
+    """Eq. (1): constant-velocity transition over dt seconds."""
+    return np.array([[1.0, 0.0, dt, 0.0], [0.0, 1.0, 0.0, dt], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def predict_state(x: np.ndarray, p: np.ndarray, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eqs. (3)-(4) without touching any filter: returns new (x, P)."""
+    f = transition(dt)
+    return f @ x, f @ p @ f.T + process_noise(q, dt)
+
+
+class RangeEKF:
+    """One EKF on one target hypothesis. `time_s` is the time the state refers to."""
+
+    __slots__ = ("kf", "q", "time_s")
+
+    def __init__(self, x0: np.ndarray, p0: np.ndarray, time_s: float, q: float) -> None:
+        x0 = np.asarray(x0, dtype=float).reshape(4)
+        p0 = np.asarray(p0, dtype=float).reshape(4, 4)
+        self.kf = ExtendedKalmanFilter(dim_x=4, dim_z=1)
+        # 1-D x: the explicit algebra below is written for it (filterpy accepts either shape).
+        self.kf.x = x0.copy()
+        self.kf.P = 0.5 * (p0 + p0.T)
+        self.q = float(q)
+        self.time_s = float(time_s)
+
+    # --- views ------------------------------------------------------------------------------
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.kf.x
+
+    @property
+    def P(self) -> np.ndarray:  # the filterpy / textbook name
+        return self.kf.P
+
+    def copy(self) -> RangeEKF:
+        return RangeEKF(self.kf.x, self.kf.P, self.time_s, self.q)
+
+    def predicted(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """State and covariance at time_s (>= self.time_s) without changing the filter."""
+        return predict_state(self.kf.x, self.kf.P, self.q, max(0.0, time_s - self.time_s))
+
+    # --- the filter -------------------------------------------------------------------------
+
+    def predict(self, time_s: float) -> None:
+        """Eqs. (1)-(4) over dt = time_s - self.time_s (the caller guarantees dt >= 0)."""
+        dt = time_s - self.time_s
+        if dt < 0.0:
+            raise ValueError(f"cannot predict backwards (dt = {dt} s)")
+        kf = self.kf
+        if dt > 0.0:
+            f = transition(dt)  # (1)
+            kf.F = f
+            kf.Q = process_noise(self.q, dt)  # (2)
+            kf.x = f @ kf.x  # (3)
+            kf.P = f @ kf.P @ f.T + kf.Q  # (4)
+        self.time_s = float(time_s)
+        kf.x_prior = kf.x
+        kf.P_prior = kf.P
+
+    def innovation(self, z: float, sigma: float, observer: tuple[float, float]) -> tuple[float, float, float]:
+        """Eqs. (5)-(8) at the current (predicted) state: returns (y, S, NIS)."""
+        x, p = self.kf.x, self.kf.P
+        dn, de = x[0] - observer[0], x[1] - observer[1]
+        h = math.hypot(dn, de)  # (5)
+        if h < 1e-9:  # on top of the target hypothesis: H undefined; make the range useless
+            return z - h, math.inf, 0.0
+        hn, he = dn / h, de / h
+        s = hn * hn * p[0, 0] + 2.0 * hn * he * p[0, 1] + he * he * p[1, 1] + sigma * sigma  # (7)
+        y = z - h  # (6)
+        return y, s, y * y / s  # (8)
+
+    def update(
+        self, z: float, sigma: float, observer: tuple[float, float], gate: float = math.inf
+    ) -> tuple[bool, float, float]:
+        """Eqs. (5)-(12). Returns (accepted, NIS, log-likelihood); a gated range leaves x, P unchanged."""
+        kf = self.kf
+        x, p = kf.x, kf.P
+        dn, de = x[0] - observer[0], x[1] - observer[1]
+        hr = math.hypot(dn, de)  # (5)
+        if hr < 1e-9:
+            return False, math.inf, -math.inf
+        hrow = np.array([dn / hr, de / hr, 0.0, 0.0])  # H, (5)
+        pht = p @ hrow  # P- H^T
+        r = sigma * sigma
+        s = float(hrow @ pht) + r  # (7)
+        y = z - hr  # (6)
+        nis = y * y / s  # (8)
+        loglik = -0.5 * (nis + _LN_2PI + math.log(s))  # (12)
+        if not nis <= gate:  # also catches NaN
+            return False, nis, loglik
+        k = pht / s  # (9)
+        kf.x = x + k * y  # (10)
+        ikh = np.eye(4) - np.outer(k, hrow)
+        kf.P = ikh @ p @ ikh.T + r * np.outer(k, k)  # (11) Joseph form
+        kf.y = y
+        kf.S = s
+        kf.SI = 1.0 / s
+        kf.K = k
+        kf.x_post = kf.x
+        kf.P_post = kf.P
+        return True, nis, loglik
+
+    # --- health -----------------------------------------------------------------------------
+
+    def health(self, max_position_sigma: float) -> str | None:
+        """None when healthy, else the reason: NaN/inf, not SPD, collapsed or exploded covariance."""
+        x, p = self.kf.x, self.kf.P
+        if not (np.isfinite(x).all() and np.isfinite(p).all()):
+            return "state or covariance not finite"
+        if abs(p - p.T).max() > 1e-9 * (1.0 + abs(p).max()):
+            return "covariance not symmetric"
+        try:
+            np.linalg.cholesky(p)
+        except np.linalg.LinAlgError:
+            return "covariance not positive definite"
+        var = p[0, 0] + p[1, 1]
+        if min(p[0, 0], p[1, 1]) < _MIN_POSITION_VARIANCE:
+            return "covariance collapsed"
+        if var > max_position_sigma**2:
+            return "covariance exploded"
+        return None
