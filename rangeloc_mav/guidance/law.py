@@ -1,0 +1,193 @@
+"""The paper's one-step optimal heading (He, Shin, Tsourdos 2019, Algorithm 1), made globally optimal.
+
+Frames (ALGORITHM.md): paper x = north, paper y = east, heading gamma = MAVLink yaw (rad, from
+north, clockwise seen from above). `rel_pos` r_k = observer minus target; `target_step` = v_t * Ts.
+
+The objective (Eqs. 6, 13, 15) is J(gamma) = sin^2(angle between r_k and r_{k+1}) with
+r_{k+1} = rbar + s * u(gamma), rbar = r_k - target_step, s = V * Ts, u = [cos, sin].
+
+dJ/dgamma = 0 factors (Eqs. 17-20) into three families:
+  (18) r_k x r_{k+1} = 0      J = 0, minima, never candidates;
+  (20a) r_{k+1} . u = 0       the paper's Eqs. 25-26 ("tangent"), needs |rbar| >= s;
+  (20b) r_k . r_{k+1} = 0     J = 1, the family the paper drops ("orthogonal"), reachable near the
+                              target, needs |r_k . rbar| <= s |r_k|.
+With a turn limit the global maximiser lies among the stationary points inside the feasible arc and
+the arc's two ends (ALGORITHM.md point 4). We evaluate J on that set and keep the best, ties broken
+toward the previous heading (Eq. 33).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+TWO_PI = 2.0 * math.pi
+# Two candidates whose J differ by less than this are a tie (Eq. 33): keep the one nearer prev.
+_TIE_TOL = 1e-12
+# A stationary point this close outside the arc (rounding) still counts as inside.
+_ARC_EPS = 1e-12
+
+Family = Literal["tangent", "orthogonal", "arc_end", "previous"]
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap to (-pi, pi] (ALGORITHM.md point 3: every heading difference is wrapped)."""
+    return math.pi - (math.pi - angle) % TWO_PI
+
+
+@dataclass(frozen=True, slots=True)
+class HeadingDecision:
+    """What the law chose and why, for logs.
+
+    heading: rad in (-pi, pi]; gain: J at that heading; family: which candidate set won;
+    turn_limited: the unconstrained optimum was outside the feasible arc.
+    """
+
+    heading: float
+    gain: float
+    family: Family
+    turn_limited: bool
+
+
+def _check_inputs(
+    rel_pos: tuple[float, float],
+    target_step: tuple[float, float],
+    prev_heading: float,
+    speed: float,
+    dt: float,
+    max_turn_rate: float,
+) -> None:
+    # One combined finite test keeps the fast path cheap; the slow path says which input is bad.
+    x, y = rel_pos
+    tx, ty = target_step
+    if (
+        math.isfinite(x + y + tx + ty + prev_heading + speed + dt)
+        and (x != 0.0 or y != 0.0)
+        and speed > 0.0
+        and dt > 0.0
+        and max_turn_rate >= 0.0
+    ):
+        return
+    for name, value in (("rel_pos north", x), ("rel_pos east", y), ("target_step north", tx),
+                        ("target_step east", ty), ("prev_heading", prev_heading), ("speed", speed),
+                        ("dt", dt)):
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+    if x == 0.0 and y == 0.0:
+        raise ValueError("rel_pos is zero: the range to the target must be > 0")
+    if speed <= 0.0:
+        raise ValueError(f"speed must be > 0, got {speed!r}")
+    if dt <= 0.0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    if math.isnan(max_turn_rate) or max_turn_rate < 0.0:
+        raise ValueError(f"max_turn_rate must be >= 0 (math.inf for no limit), got {max_turn_rate!r}")
+
+
+def information_gain(
+    heading: float,
+    rel_pos: tuple[float, float],
+    target_step: tuple[float, float],
+    speed: float,
+    dt: float,
+) -> float:
+    """J(heading) = sin^2 of the bearing change over one step (Eq. 15). 0 if r_{k+1} = 0."""
+    x, y = rel_pos
+    s = speed * dt
+    nx = x - target_step[0] + s * math.cos(heading)  # Eq. 13
+    ny = y - target_step[1] + s * math.sin(heading)
+    d = (x * x + y * y) * (nx * nx + ny * ny)
+    if d == 0.0:
+        return 0.0
+    c = x * ny - nx * y
+    return c * c / d
+
+
+def decide_heading(
+    rel_pos: tuple[float, float],
+    target_step: tuple[float, float],
+    prev_heading: float,
+    speed: float,
+    dt: float,
+    max_turn_rate: float,
+) -> HeadingDecision:
+    """The global maximiser of J over the feasible arc, with the reason it won."""
+    _check_inputs(rel_pos, target_step, prev_heading, speed, dt, max_turn_rate)
+    x, y = rel_pos
+    s = speed * dt
+    bx = x - target_step[0]  # rbar = r_k - v_t (Sec. 3.1)
+    by = y - target_step[1]
+    rr = x * x + y * y
+    half_arc = max_turn_rate * dt
+    limited = half_arc < math.pi  # ALGORITHM.md point 4: gamma_max >= pi means no limit
+    prev = wrap_angle(prev_heading)
+
+    # Stationary points as (heading, family). Both families reduce to |a| cos(gamma - phi) = c.
+    stationary: list[tuple[float, Family]] = []
+    rho = math.hypot(bx, by)
+    if rho >= s:  # (20a) rbar . u = -s; Eqs. 25-26 in the form gamma = phi +- acos(-s/|rbar|)
+        phi = math.atan2(by, bx)
+        w = math.acos(-s / rho)
+        stationary.append((phi + w, "tangent"))
+        stationary.append((phi - w, "tangent"))
+    rnorm = math.sqrt(rr)
+    k = -(x * bx + y * by) / (s * rnorm)  # (20b) r_k . u = -(r_k . rbar) / s
+    if -1.0 <= k <= 1.0:
+        theta = math.atan2(y, x)
+        w = math.acos(k)
+        stationary.append((theta + w, "orthogonal"))
+        stationary.append((theta - w, "orthogonal"))
+
+    # Candidates: stationary points inside the arc, the arc's ends, and prev itself (J may be flat).
+    cands: list[tuple[float, Family]] = []
+    unconstrained_j = -1.0
+    for h, family in stationary:
+        if not limited or abs(wrap_angle(h - prev)) <= half_arc + _ARC_EPS:
+            cands.append((h, family))
+        else:  # the best J the turn limit gave away, for `turn_limited`
+            nx = bx + s * math.cos(h)
+            ny = by + s * math.sin(h)
+            d = rr * (nx * nx + ny * ny)
+            if d > 0.0:
+                c = x * ny - nx * y
+                unconstrained_j = max(unconstrained_j, c * c / d)
+    if limited:
+        cands.append((prev - half_arc, "arc_end"))
+        cands.append((prev + half_arc, "arc_end"))
+    cands.append((prev, "previous"))
+
+    best_h, best_family = prev, "previous"
+    best_j = -1.0
+    best_off = math.inf
+    for h, family in cands:
+        nx = bx + s * math.cos(h)  # Eq. 13
+        ny = by + s * math.sin(h)
+        d = rr * (nx * nx + ny * ny)
+        if d == 0.0:
+            j = 0.0
+        else:
+            c = x * ny - nx * y  # Eq. 15
+            j = c * c / d
+        off = abs(wrap_angle(h - prev))
+        if j > best_j + _TIE_TOL or (j >= best_j - _TIE_TOL and off < best_off):
+            best_h, best_j, best_off, best_family = h, j, off, family
+
+    turn_limited = limited and unconstrained_j > best_j + 1e-9
+    return HeadingDecision(wrap_angle(best_h), best_j, best_family, turn_limited)
+
+
+def optimal_heading(
+    rel_pos: tuple[float, float],
+    target_step: tuple[float, float],
+    prev_heading: float,
+    speed: float,
+    dt: float,
+    max_turn_rate: float,
+) -> float:
+    """Heading in (-pi, pi] maximising J within |wrap(h - prev_heading)| <= max_turn_rate * dt.
+
+    rel_pos: (north, east) observer minus target, m. target_step: target velocity * dt, m.
+    prev_heading: rad. speed: m/s > 0. dt: s > 0. max_turn_rate: rad/s >= 0, math.inf = no limit.
+    Raises ValueError naming the bad input (NaN, inf, zero range, speed/dt <= 0, rate < 0).
+    """
+    return decide_heading(rel_pos, target_step, prev_heading, speed, dt, max_turn_rate).heading
