@@ -23,6 +23,17 @@ Equations (numbered for the comments below; CWNA model, Bar-Shalom, Li & Kirubar
     (10) x+ = x- + K y
     (11) P+ = (I - K H) P- (I - K H)^T + K R K^T        (Joseph form, stays SPD)
     (12) log-likelihood = -1/2 (NIS + ln(2 pi S))
+
+Optional second-order correction (`second_order=True`, the Gaussian second-order filter,
+Bar-Shalom et al. sec. 10.3.3, written out for the range): the range is curved across the line
+of sight, d2h/dp2 = t t^T / h with t the unit tangent, so with the tangential position variance
+v_t = t^T P- t
+    (6')  y = z - (h(x-) + v_t / (2 h))
+    (7')  S = H P- H^T + R + v_t^2 / (2 h^2)
+Both terms vanish once the position is known to well below the range (v_t << h^2) and the filter
+is then the plain EKF; while the position is a wide arc (the ring bank, a poor prior) they keep
+the filter from becoming overconfident, which is how range-only EKFs usually lock onto a wrong
+answer.
 """
 
 from __future__ import annotations
@@ -66,9 +77,11 @@ def predict_state(x: np.ndarray, p: np.ndarray, q: float, dt: float) -> tuple[np
 class RangeEKF:
     """One EKF on one target hypothesis. `time_s` is the time the state refers to."""
 
-    __slots__ = ("kf", "q", "time_s")
+    __slots__ = ("kf", "q", "second_order", "time_s")
 
-    def __init__(self, x0: np.ndarray, p0: np.ndarray, time_s: float, q: float) -> None:
+    def __init__(
+        self, x0: np.ndarray, p0: np.ndarray, time_s: float, q: float, second_order: bool = False
+    ) -> None:
         x0 = np.asarray(x0, dtype=float).reshape(4)
         p0 = np.asarray(p0, dtype=float).reshape(4, 4)
         self.kf = ExtendedKalmanFilter(dim_x=4, dim_z=1)
@@ -76,6 +89,7 @@ class RangeEKF:
         self.kf.x = x0.copy()
         self.kf.P = 0.5 * (p0 + p0.T)
         self.q = float(q)
+        self.second_order = bool(second_order)
         self.time_s = float(time_s)
 
     # --- views ------------------------------------------------------------------------------
@@ -89,7 +103,7 @@ class RangeEKF:
         return self.kf.P
 
     def copy(self) -> RangeEKF:
-        return RangeEKF(self.kf.x, self.kf.P, self.time_s, self.q)
+        return RangeEKF(self.kf.x, self.kf.P, self.time_s, self.q, self.second_order)
 
     def predicted(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """State and covariance at time_s (>= self.time_s) without changing the filter."""
@@ -123,6 +137,10 @@ class RangeEKF:
         hn, he = dn / h, de / h
         s = hn * hn * p[0, 0] + 2.0 * hn * he * p[0, 1] + he * he * p[1, 1] + sigma * sigma  # (7)
         y = z - h  # (6)
+        if self.second_order:
+            vt = he * he * p[0, 0] - 2.0 * hn * he * p[0, 1] + hn * hn * p[1, 1]  # t^T P t, t = (-he, hn)
+            y -= 0.5 * vt / h  # (6')
+            s += 0.5 * (vt / h) ** 2  # (7')
         return y, s, y * y / s  # (8)
 
     def update(
@@ -140,6 +158,11 @@ class RangeEKF:
         r = sigma * sigma
         s = float(hrow @ pht) + r  # (7)
         y = z - hr  # (6)
+        if self.second_order:
+            hn, he = hrow[0], hrow[1]
+            vt = he * he * p[0, 0] - 2.0 * hn * he * p[0, 1] + hn * hn * p[1, 1]  # t^T P t
+            y -= 0.5 * vt / hr  # (6')
+            s += 0.5 * (vt / hr) ** 2  # (7')
         nis = y * y / s  # (8)
         loglik = -0.5 * (nis + _LN_2PI + math.log(s))  # (12)
         if not nis <= gate:  # also catches NaN
@@ -147,7 +170,8 @@ class RangeEKF:
         k = pht / s  # (9)
         kf.x = x + k * y  # (10)
         ikh = np.eye(4) - np.outer(k, hrow)
-        kf.P = ikh @ p @ ikh.T + r * np.outer(k, k)  # (11) Joseph form
+        # (11) Joseph form; with (7') the "R" of the Joseph term is S - H P- H^T
+        kf.P = ikh @ p @ ikh.T + (s - float(hrow @ pht)) * np.outer(k, k)
         kf.y = y
         kf.S = s
         kf.SI = 1.0 / s

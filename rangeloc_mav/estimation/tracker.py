@@ -1,0 +1,216 @@
+"""TargetTracker: the one estimator component the localiser uses.
+
+Per range: sanity check -> (start | re-start) -> predict -> NIS gate -> update -> health check.
+Pure and synchronous: time comes in with the data, nothing here reads a clock or does I/O.
+
+Re-initialisation rules (the new filter starts from the measurement being processed):
+- time going backwards (m.time_s earlier than the filter's time): an autopilot reboot resets
+  time_boot_ms to 0, and a negative dt cannot be predicted, so the filter restarts;
+- a gap longer than `max_predict_gap` since the filter's time: the prediction would be
+  meaningless, restart;
+- `max_consecutive_rejections` gate rejections in a row: the filter, not the sensor, is wrong;
+- an unhealthy filter after an update (NaN/inf, not SPD, collapsed or exploded covariance).
+A restart uses `init.reinit_mode` (default `ring`, around the current range); `prior` re-uses the
+configured prior. The very first start uses `init.mode`. Wherever `prior` is asked for but
+`init.position` is None, the tracker falls back to `ring`: there is nothing else to start from.
+
+Readings that are not measurements (check_range: NaN/inf time or range, range <= 0, outside
+[min_range, max_range], bad sigma; or a non-finite observer position) are rejected before any
+filter sees them and do not count toward the consecutive-rejection rule: a sensor sending
+garbage says nothing about whether the filter is wrong.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rangeloc_mav.config import EstimatorConfig
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
+from rangeloc_mav.estimation.estimate import Estimate
+from rangeloc_mav.estimation.initiator import RingBank, prior_filter
+from rangeloc_mav.estimation.measurements import RangeMeasurement, Rejection, check_range
+
+log = logging.getLogger(__name__)
+
+GATE_REASON = "innovation outside gate"
+
+
+@dataclass(frozen=True, slots=True)
+class TrackerUpdate:
+    """What one call of TargetTracker.process did.
+
+    accepted: the range was used (updated the filter or started it).
+    rejection: why not, when not accepted.
+    estimate: the estimate after this call (None only before any usable estimate exists).
+    reinitialised: the filter was restarted on this call (not set for the very first start).
+    """
+
+    accepted: bool
+    rejection: Rejection | None
+    estimate: Estimate | None
+    reinitialised: bool
+
+
+class TargetTracker:
+    """Range-only target tracker: a ring bank or prior EKF at the start, one EKF afterwards."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self.config = config
+        self.gate = chi2_1_quantile(config.gate_probability)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the target and zero the counters."""
+        self._ekf: RangeEKF | None = None
+        self._bank: RingBank | None = None
+        self._consecutive_rejections = 0
+        self.accepted = 0
+        self.rejected = 0
+        self.rejections_by_reason: dict[str, int] = {}
+        self.reinitialisations = 0
+        self.last_reinit_reason: str | None = None
+
+    # --- state --------------------------------------------------------------------------------
+
+    @property
+    def mode(self) -> str:
+        """'empty' before the first range, 'ring' while the bank runs, 'ekf' afterwards."""
+        if self._bank is not None:
+            return "ring"
+        return "ekf" if self._ekf is not None else "empty"
+
+    @property
+    def time_s(self) -> float | None:
+        if self._bank is not None:
+            return self._bank.time_s
+        return None if self._ekf is None else self._ekf.time_s
+
+    @property
+    def filter(self) -> RangeEKF | None:
+        """The single EKF (None while the ring bank runs); read-only use, for tests and logs."""
+        return self._ekf
+
+    @property
+    def bank(self) -> RingBank | None:
+        return self._bank
+
+    def estimate(self) -> Estimate | None:
+        """The current estimate at the filter's own time."""
+        return self._estimate(None)
+
+    def estimate_at(self, time_s: float) -> Estimate | None:
+        """Prediction to time_s without an update and without changing the tracker.
+        A time_s earlier than the filter's time returns the estimate at the filter's time."""
+        if not math.isfinite(time_s):
+            return self._estimate(None)
+        return self._estimate(time_s)
+
+    def _estimate(self, time_s: float | None) -> Estimate | None:
+        if self._bank is not None:
+            x, p = self._bank.estimate(time_s)
+            t = self._bank.time_s
+            healthy = self._bank.best().health(self.config.max_position_sigma) is None
+        elif self._ekf is not None:
+            t = self._ekf.time_s
+            if time_s is None or time_s <= t:
+                x, p = self._ekf.x.copy(), self._ekf.P.copy()
+            else:
+                x, p = self._ekf.predicted(time_s)
+            healthy = self._ekf.health(self.config.max_position_sigma) is None
+        else:
+            return None
+        if time_s is not None and time_s > t:
+            t = time_s
+        sigma2 = p[0, 0] + p[1, 1]
+        healthy = healthy and bool(np.isfinite(x).all()) and sigma2 <= self.config.max_position_sigma**2
+        converged = healthy and math.sqrt(max(sigma2, 0.0)) < self.config.converged_radius
+        return Estimate(
+            time_s=float(t),
+            position=(float(x[0]), float(x[1])),
+            velocity=(float(x[2]), float(x[3])),
+            covariance=p,
+            healthy=healthy,
+            converged=converged,
+        )
+
+    # --- the step -----------------------------------------------------------------------------
+
+    def process(self, m: RangeMeasurement, observer_position: tuple[float, float]) -> TrackerUpdate:
+        """One range, with the observer's position at m.time_s (local NED north, east, m)."""
+        cfg = self.config
+        reason = check_range(m, cfg.min_range, cfg.max_range)
+        if reason is None and not (math.isfinite(observer_position[0]) and math.isfinite(observer_position[1])):
+            reason = "observer position not finite"
+        if reason is not None:
+            return self._reject(Rejection(m.time_s, reason, m.range_m), count_toward_reinit=False)
+        obs = (float(observer_position[0]), float(observer_position[1]))
+        sigma = cfg.sigma_r if m.sigma_m is None else m.sigma_m
+
+        t = self.time_s
+        if t is None:
+            return self._start(m, obs, sigma, cfg.init.mode, reinit_reason=None)
+        if m.time_s < t:
+            return self._start(m, obs, sigma, cfg.init.reinit_mode, "time went backwards")
+        if m.time_s - t > cfg.max_predict_gap:
+            return self._start(m, obs, sigma, cfg.init.reinit_mode, "gap longer than max_predict_gap")
+
+        if self._bank is not None:
+            ok, nis = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
+            health = self._bank.best().health(cfg.max_position_sigma) if ok else None
+        else:
+            assert self._ekf is not None
+            self._ekf.predict(m.time_s)
+            ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            health = self._ekf.health(cfg.max_position_sigma) if ok else None
+        if not ok:
+            if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
+                return self._start(m, obs, sigma, cfg.init.reinit_mode, "too many consecutive rejections")
+            return self._reject(Rejection(m.time_s, GATE_REASON, m.range_m, nis), count_toward_reinit=True)
+        if health is not None:
+            return self._start(m, obs, sigma, cfg.init.reinit_mode, f"unhealthy: {health}")
+        self._consecutive_rejections = 0
+        if self._bank is not None:
+            single = self._bank.collapsed()
+            if single is not None:
+                log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", m.time_s, len(self._bank))
+                self._ekf, self._bank = single, None
+        self.accepted += 1
+        return TrackerUpdate(True, None, self._estimate(None), False)
+
+    def _reject(self, rejection: Rejection, count_toward_reinit: bool) -> TrackerUpdate:
+        self.rejected += 1
+        self.rejections_by_reason[rejection.reason] = self.rejections_by_reason.get(rejection.reason, 0) + 1
+        if count_toward_reinit:
+            self._consecutive_rejections += 1
+        return TrackerUpdate(False, rejection, self._estimate(None), False)
+
+    def _start(
+        self, m: RangeMeasurement, obs: tuple[float, float], sigma: float, mode: str, reinit_reason: str | None
+    ) -> TrackerUpdate:
+        """(Re)start from measurement m: a ring bank around it, or the prior updated with it."""
+        cfg = self.config
+        reinit = reinit_reason is not None
+        if reinit:
+            self.reinitialisations += 1
+            self.last_reinit_reason = reinit_reason
+            log.debug("re-initialising at t=%.3f: %s", m.time_s, reinit_reason)
+        self._consecutive_rejections = 0
+        if mode == "prior" and cfg.init.position is not None:
+            self._bank = None
+            self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order)
+            ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            if not ok:
+                self._consecutive_rejections = 1
+                rej = Rejection(m.time_s, GATE_REASON, m.range_m, nis)
+                self.rejected += 1
+                self.rejections_by_reason[GATE_REASON] = self.rejections_by_reason.get(GATE_REASON, 0) + 1
+                return TrackerUpdate(False, rej, self._estimate(None), reinit)
+        else:
+            self._ekf = None
+            self._bank = RingBank(cfg, m.range_m, sigma, m.time_s, obs)
+        self.accepted += 1
+        return TrackerUpdate(True, None, self._estimate(None), reinit)
