@@ -331,7 +331,7 @@ class Px4(Autopilot):
         if self.mode == "OFFBOARD" and self.setpoint is not None:
             return self._velocity(self.setpoint, obs)
         if self.mode == "AUTO_TAKEOFF":
-            if obs.altitude >= self.takeoff_altitude - 0.2:
+            if obs.altitude >= self.takeoff_altitude - 0.1:
                 self.intended = "AUTO_LOITER"
                 self._switch("AUTO_LOITER")
                 self.target_altitude = obs.altitude
@@ -412,7 +412,7 @@ class ArduPilot(Autopilot):
     def fly(self, t: float, obs: Observer, dt: float) -> Command:
         if self.mode == "GUIDED":
             if self.taking_off:
-                if obs.altitude >= self.takeoff_altitude - 0.2:
+                if obs.altitude >= self.takeoff_altitude - 0.1:
                     self.taking_off = False
                     self.target_altitude = obs.altitude
                 return Command(0.0, 0.0, None, self._altitude_hold(obs, self.takeoff_altitude))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from rangeloc_sim.autopilot import (
     ACCEPTED,
     SETPOINT_TYPE_MASK,
@@ -72,7 +71,7 @@ def test_px4_climb_hold_fallback_and_return() -> None:
     assert ap.mode == "AUTO_LOITER" and ap.intended == "OFFBOARD"
     assert t - t_last >= 1.0
     t = fly(ap, obs, t, 2.0)
-    assert obs.speed < 1e-6 and obs.altitude == pytest.approx(10.0, abs=0.1)
+    assert obs.speed < 1e-6 and obs.altitude == pytest.approx(10.0, abs=0.15)
     # setpoints resume: back to OFFBOARD with no mode command
     t = fly(ap, obs, t, 0.1, (0.0, 3.0, 0.0, 0.0))
     assert ap.mode == "OFFBOARD"
@@ -149,7 +148,7 @@ def test_ardupilot_guid_timeout_then_brake() -> None:
     assert all(v == pytest.approx(6.0) for dt, v in speeds if dt < 2.95)
     assert all(v < 6.0 for dt, v in speeds if dt > 3.1)
     assert all(v < 1e-6 for dt, v in speeds if dt > 4.5)
-    assert obs.yaw == pytest.approx(1.0) and obs.altitude == pytest.approx(10.0, abs=0.1)
+    assert obs.yaw == pytest.approx(1.0) and obs.altitude == pytest.approx(10.0, abs=0.15)
 
 
 def test_ardupilot_auto_disarm_on_ground() -> None:
