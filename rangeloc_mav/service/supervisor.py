@@ -1,0 +1,370 @@
+"""The supervisor: when the service may command the vehicle, as pure code.
+
+Inputs are events with times (the service clock, seconds; under SITL speed-up it runs at the
+vehicle's rate); outputs are the state, what the setpoint stream must carry (`stream`), and
+actions for the shell (state changes to log and send as STATUSTEXT, engagement commands).
+No I/O, no clocks: every rule is unit-testable by feeding events.
+
+States (docs/service-behaviour.md):
+  waiting_for_vehicle  no autopilot heartbeat for link_timeout (or never)
+  standby              vehicle heard, not in OFFBOARD/GUIDED (or the pilot has control)
+  initialising         in OFFBOARD/GUIDED, estimate not converged (or climbing, or no estimate yet)
+  tracking             in OFFBOARD/GUIDED, estimate converged
+  holding              in OFFBOARD/GUIDED, outside the geofence: zero-velocity setpoints
+  failsafe             we stopped commanding: stale position/range data or link lost while engaged
+  stopped              shutting down
+
+Rules that never bend:
+- Someone else leaving OFFBOARD/GUIDED while we command (the pilot, the GCS, an autopilot
+  failsafe) stops the stream at once and latches: the service never re-enters the mode itself.
+- A stop for stale data or link loss latches too: PX4 returns to OFFBOARD by itself when
+  setpoints resume after its failsafe, so resuming is a decision (`resume_after_failsafe`).
+- A latch clears when the vehicle disarms (a new flight), on `resume_after_failsafe` for
+  failsafe latches once data is fresh again, and when the pilot selects the mode again while
+  we send nothing (possible on ArduPilot; PX4 refuses OFFBOARD without setpoints).
+- auto_engage sends mode/arm/takeoff commands only before the first engagement of this run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+from rangeloc_mav.config import EngagementConfig, SafetyConfig
+
+
+class State(StrEnum):
+    WAITING_FOR_VEHICLE = "waiting_for_vehicle"
+    STANDBY = "standby"
+    INITIALISING = "initialising"
+    TRACKING = "tracking"
+    HOLDING = "holding"
+    FAILSAFE = "failsafe"
+    STOPPED = "stopped"
+
+
+# Numbers for the tlog's decision records (state_code).
+STATE_CODES = {s: i for i, s in enumerate(State)}
+
+
+class Stream(StrEnum):
+    NONE = "none"  # send no setpoints
+    HOLD = "hold"  # zero horizontal velocity, yaw held, altitude held
+    GUIDANCE = "guidance"  # the localiser's last command
+
+
+ENGAGED_STATES = frozenset({State.INITIALISING, State.TRACKING, State.HOLDING})
+
+# MAV_SEVERITY
+SEVERITY_WARNING = 4
+SEVERITY_NOTICE = 5
+SEVERITY_INFO = 6
+
+
+@dataclass(frozen=True, slots=True)
+class StateChange:
+    time: float
+    old: State
+    new: State
+    reason: str
+    stream: Stream
+    severity: int
+
+    @property
+    def text(self) -> str:
+        """The STATUSTEXT line (cut to 50 characters by the encoder)."""
+        return f"rangeloc: {self.new} ({self.reason})"
+
+
+@dataclass(frozen=True, slots=True)
+class EngageCommand:
+    """Ask the vehicle into OFFBOARD/GUIDED (auto_engage only)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ArmCommand:
+    """Arm the vehicle (auto_engage with arm: true only)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TakeoffCommand:
+    """MAV_CMD_NAV_TAKEOFF (ArduPilot, auto_engage with takeoff: true only)."""
+
+    altitude: float
+
+
+Action = StateChange | EngageCommand | ArmCommand | TakeoffCommand
+
+# Latch kinds.
+_PILOT = "pilot"
+_FAILSAFE = "failsafe"
+_GEOFENCE = "geofence"
+_SHUTDOWN = "shutdown"
+
+# PX4 enters OFFBOARD only after setpoints streamed for about 1 s (MAVLINK.md); wait a bit longer.
+PX4_PRESTREAM_S = 1.5
+# Resend an unanswered auto-engage command after this long.
+COMMAND_RETRY_S = 2.0
+# Horizontal guidance waits while the vehicle is this far below the guidance altitude.
+CLIMB_MARGIN_M = 2.0
+# A vehicle below this altitude is on the ground (for the takeoff command).
+AIRBORNE_M = 1.0
+
+
+def inside_geofence(north: float, east: float, home: tuple[float, float], radius: float) -> bool:
+    return math.hypot(north - home[0], east - home[1]) <= radius
+
+
+class Supervisor:
+    """Feed events, read `state` and `stream`; each event returns the actions it caused."""
+
+    def __init__(
+        self,
+        engagement: EngagementConfig,
+        safety: SafetyConfig,
+        *,
+        altitude: float,
+        now: float = 0.0,
+    ) -> None:
+        self.engagement = engagement
+        self.safety = safety
+        self.altitude = altitude  # m, the guidance altitude (for the climb rule)
+        self.state = State.WAITING_FOR_VEHICLE
+        self.stream = Stream.NONE
+        self.reason = "no heartbeat yet"
+        self.changes: list[StateChange] = []
+        # facts
+        self._hb_time: float | None = None
+        self._flavour: str | None = None
+        self._mode_ours = False
+        self._mode_name = ""
+        self._armed = False
+        self._pos_time: float | None = None
+        self._pos: tuple[float, float] | None = None
+        self._alt: float | None = None
+        self._range_time: float | None = None
+        self._est_valid = False
+        self._est_converged = False
+        self._home = (0.0, 0.0)
+        # decisions
+        self._latch: str | None = None
+        self._latch_reason = ""
+        self._engaged_once = False
+        self._hold_since: float | None = None
+        self._last_engage_cmd: float | None = None
+        self._last_arm_cmd: float | None = None
+        self._last_takeoff_cmd: float | None = None
+        self._armed_once = False  # armed while engaged: auto-arm is done for this run
+        self._takeoff_done = False
+
+    # --- events -------------------------------------------------------------------------------
+
+    def heartbeat(
+        self, now: float, *, flavour: str, mode_ours: bool, armed: bool, mode_name: str = ""
+    ) -> list[Action]:
+        """The autopilot's HEARTBEAT (only the configured autopilot's: a GCS heartbeat is not it)."""
+        was_ours, was_armed = self._mode_ours and self._link_up(now), self._armed
+        self._hb_time, self._flavour = now, flavour
+        self._mode_ours, self._mode_name, self._armed = mode_ours, mode_name, armed
+        actions: list[Action] = []
+        if was_armed and not armed and self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
+            self._latch = None  # disarmed: the flight is over, a new engagement is the pilot's
+        if was_ours and not mode_ours and self.state in ENGAGED_STATES:
+            self._set_latch(_PILOT, f"pilot took over ({mode_name or 'mode changed'})")
+        elif (
+            not was_ours and mode_ours and self._latch == _PILOT and self.stream == Stream.NONE
+        ):
+            self._latch = None  # the pilot selected the mode while we sent nothing: their choice
+        if mode_ours:
+            self._engaged_once = True
+            self._armed_once = self._armed_once or armed
+        return actions + self._update(now)
+
+    def position(self, now: float, north: float, east: float, altitude: float) -> list[Action]:
+        """A fresh LOCAL_POSITION_NED (altitude = -down, m above the local origin)."""
+        if all(map(math.isfinite, (north, east, altitude))):
+            self._pos_time, self._pos, self._alt = now, (north, east), altitude
+        return self._update(now)
+
+    def home(self, now: float, north: float, east: float) -> list[Action]:
+        """HOME_POSITION in the local frame: the geofence centre (the origin until it arrives)."""
+        if math.isfinite(north) and math.isfinite(east):
+            self._home = (north, east)
+        return self._update(now)
+
+    def range_received(self, now: float) -> list[Action]:
+        """A range from the configured source arrived (accepted or gated: data is flowing)."""
+        self._range_time = now
+        return self._update(now)
+
+    def estimate(self, now: float, *, valid: bool, converged: bool) -> list[Action]:
+        """After each localiser step: is there an estimate to fly on, has it converged."""
+        self._est_valid, self._est_converged = valid, valid and converged
+        return self._update(now)
+
+    def tick(self, now: float) -> list[Action]:
+        """Periodic: timeouts (link, data age) are noticed here."""
+        return self._update(now)
+
+    def shutdown(self, now: float, reason: str = "shutdown") -> list[Action]:
+        """Stop commanding for good (SIGTERM/SIGINT)."""
+        self._latch, self._latch_reason = _SHUTDOWN, reason
+        return self._update(now)
+
+    # --- facts --------------------------------------------------------------------------------
+
+    @property
+    def flavour(self) -> str | None:
+        return self._flavour
+
+    @property
+    def latched(self) -> str | None:
+        return self._latch
+
+    def _link_up(self, now: float) -> bool:
+        return self._hb_time is not None and now - self._hb_time <= self.safety.link_timeout
+
+    def _fresh(self, t: float | None, now: float) -> bool:
+        return t is not None and now - t <= self.safety.max_data_age
+
+    def _stale_reason(self, now: float) -> str | None:
+        if not self._fresh(self._pos_time, now):
+            return "position data stale"
+        if not self._fresh(self._range_time, now):
+            return "range data stale"
+        return None
+
+    def _set_latch(self, kind: str, reason: str) -> None:
+        self._latch, self._latch_reason = kind, reason
+
+    # --- the rule -----------------------------------------------------------------------------
+
+    def _update(self, now: float) -> list[Action]:
+        state, stream, reason = self._decide(now)
+        actions: list[Action] = []
+        if stream == Stream.HOLD and self.stream == Stream.NONE:
+            self._hold_since = now
+        elif stream == Stream.NONE:
+            self._hold_since = None
+        if state != self.state:
+            severity = SEVERITY_WARNING if state == State.FAILSAFE or self._latch == _PILOT else (
+                SEVERITY_NOTICE if state in ENGAGED_STATES else SEVERITY_INFO)
+            change = StateChange(now, self.state, state, reason, stream, severity)
+            self.changes.append(change)
+            actions.append(change)
+        self.state, self.stream, self.reason = state, stream, reason
+        actions += self._engagement_actions(now)
+        return actions
+
+    def _decide(self, now: float) -> tuple[State, Stream, str]:
+        """The state, the stream and why, from the facts and the latch; sets latches on breaches."""
+        if self._latch == _SHUTDOWN:
+            return State.STOPPED, Stream.NONE, self._latch_reason
+        link_up = self._link_up(now)
+        stale = self._stale_reason(now)
+        if self._latch == _FAILSAFE and self.engagement.resume_after_failsafe and link_up and stale is None \
+                and self._est_valid:
+            self._latch = None  # configured: resuming after our own failsafe is allowed
+        if not link_up:
+            if self.state in ENGAGED_STATES:
+                self._set_latch(_FAILSAFE, "link lost")
+            if self._latch in (_FAILSAFE, _GEOFENCE):
+                return State.FAILSAFE, Stream.NONE, "link lost" if self._hb_time else self._latch_reason
+            why = "no heartbeat" if self._hb_time else "no heartbeat yet"
+            return State.WAITING_FOR_VEHICLE, Stream.NONE, why
+        if self._latch == _PILOT:
+            return State.STANDBY, Stream.NONE, self._latch_reason
+        if self._latch == _FAILSAFE:
+            return State.FAILSAFE, Stream.NONE, self._latch_reason
+        if not self._mode_ours:
+            if self._latch == _GEOFENCE:  # left HOLDING by a mode change was handled as pilot
+                self._latch = None
+            # PX4 refuses OFFBOARD without recent setpoints: offer a hold stream to engage into.
+            offer = self._flavour == "px4" and stale is None and self._est_valid
+            if offer:
+                return State.STANDBY, Stream.HOLD, f"ready, {self._mode_name or 'not engaged'}"
+            why = stale or ("no estimate yet" if not self._est_valid else self._mode_name or "not engaged")
+            return State.STANDBY, Stream.NONE, why
+        # in OFFBOARD/GUIDED
+        if stale is not None:
+            if self.state not in ENGAGED_STATES:  # not commanding yet: nothing to stop
+                return State.STANDBY, Stream.NONE, stale
+            self._set_latch(_FAILSAFE, stale)
+            return State.FAILSAFE, Stream.NONE, stale
+        if self._latch == _GEOFENCE or (
+            self._pos is not None and not inside_geofence(*self._pos, self._home, self.safety.geofence_radius)
+        ):
+            self._set_latch(_GEOFENCE, "outside geofence")
+            return State.HOLDING, Stream.HOLD, "outside geofence"
+        if self._alt is not None and self._alt < self.altitude - CLIMB_MARGIN_M:
+            return State.INITIALISING, Stream.HOLD, "climbing"
+        if not self._est_valid:
+            return State.INITIALISING, Stream.HOLD, "no estimate yet"
+        if not self._est_converged:
+            return State.INITIALISING, Stream.GUIDANCE, "estimate not converged"
+        return State.TRACKING, Stream.GUIDANCE, "estimate converged"
+
+    def _engagement_actions(self, now: float) -> list[Action]:
+        """auto_engage: mode, arm and takeoff commands, before the first engagement of this run only."""
+        e = self.engagement
+        if e.policy != "auto_engage" or self._latch is not None or not self._link_up(now):
+            return []
+        actions: list[Action] = []
+        if not self._mode_ours and not self._engaged_once and self.state == State.STANDBY:
+            ready = self._est_valid and self._stale_reason(now) is None
+            if self._flavour == "px4":
+                ready = ready and self._hold_since is not None and now - self._hold_since >= PX4_PRESTREAM_S
+            if ready and _due(self._last_engage_cmd, now):
+                self._last_engage_cmd = now
+                actions.append(EngageCommand())
+        if self._mode_ours and e.arm and not self._armed and not self._armed_once \
+                and _due(self._last_arm_cmd, now):
+            self._last_arm_cmd = now
+            actions.append(ArmCommand())
+            # ArduPilot disarms on the ground if the takeoff does not follow at once (MAVLINK.md);
+            # PX4 climbs on the setpoints' vd instead.
+            if e.takeoff and self._flavour == "ardupilot" and (self._alt or 0.0) < AIRBORNE_M:
+                self._last_takeoff_cmd = now
+                actions.append(TakeoffCommand(e.takeoff_altitude))
+        if self._mode_ours and self._armed and e.takeoff and self._flavour == "ardupilot" \
+                and not self._takeoff_done:
+            if (self._alt or 0.0) >= AIRBORNE_M:
+                self._takeoff_done = True  # airborne: the takeoff worked
+            elif _due(self._last_takeoff_cmd, now):
+                self._last_takeoff_cmd = now
+                actions.append(TakeoffCommand(e.takeoff_altitude))
+        return actions
+
+
+def _due(last: float | None, now: float) -> bool:
+    return last is None or now - last >= COMMAND_RETRY_S
+
+
+# --- safety shaping of a command (pure) --------------------------------------------------------
+
+
+def limit_standoff(
+    velocity: tuple[float, float],
+    observer: tuple[float, float],
+    target: tuple[float, float],
+    min_standoff: float,
+    horizon_s: float = 1.0,
+) -> tuple[tuple[float, float], bool]:
+    """Remove the inward part of `velocity` that would bring the observer within min_standoff.
+
+    The inward (toward the target estimate) speed is capped at (distance - min_standoff) /
+    horizon_s, so the observer slows its approach and never crosses the circle; the tangential
+    part is kept. Returns (velocity, limited).
+    """
+    dn, de = observer[0] - target[0], observer[1] - target[1]
+    dist = math.hypot(dn, de)
+    if min_standoff <= 0 or dist == 0.0 or not math.isfinite(dist):
+        return velocity, False
+    un, ue = dn / dist, de / dist  # outward unit vector
+    radial = velocity[0] * un + velocity[1] * ue  # > 0 outward
+    max_inward = max(0.0, dist - min_standoff) / horizon_s
+    if -radial <= max_inward:
+        return velocity, False
+    excess = -radial - max_inward  # inward speed to remove
+    return (velocity[0] + excess * un, velocity[1] + excess * ue), True

@@ -1,0 +1,268 @@
+"""The supervisor state machine: every transition, fed events by hand (no I/O, no clocks)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from rangeloc_mav.config import EngagementConfig, SafetyConfig
+from rangeloc_mav.service.supervisor import (
+    ArmCommand,
+    EngageCommand,
+    State,
+    StateChange,
+    Stream,
+    Supervisor,
+    TakeoffCommand,
+    limit_standoff,
+)
+
+SAFETY = SafetyConfig(geofence_radius=100.0, min_standoff=5.0, max_data_age=0.5, link_timeout=3.0)
+ALT = 15.0
+
+
+def make(policy: str = "wait_for_pilot", **eng: object) -> Supervisor:
+    return Supervisor(EngagementConfig(policy=policy, **eng), SAFETY, altitude=ALT)  # type: ignore[arg-type]
+
+
+def feed(s: Supervisor, t: float, *, mode_ours: bool, flavour: str = "px4", armed: bool = True,
+         alt: float = ALT, est: bool = True, converged: bool = False, pos: tuple[float, float] = (0.0, 0.0),
+         heartbeat: bool = True) -> list[object]:
+    """Everything fresh at time t."""
+    out: list[object] = []
+    if heartbeat:
+        out += s.heartbeat(t, flavour=flavour, mode_ours=mode_ours, armed=armed,
+                           mode_name="OFFBOARD" if mode_ours else "POSCTL")
+    out += s.position(t, pos[0], pos[1], alt)
+    out += s.range_received(t)
+    out += s.estimate(t, valid=est, converged=converged)
+    return out
+
+
+def changes(actions: list[object]) -> list[StateChange]:
+    return [a for a in actions if isinstance(a, StateChange)]
+
+
+def test_starts_waiting_and_first_heartbeat_gives_standby() -> None:
+    s = make()
+    assert s.state == State.WAITING_FOR_VEHICLE and s.stream == Stream.NONE
+    acts = s.heartbeat(0.0, flavour="px4", mode_ours=False, armed=False)
+    assert s.state == State.STANDBY
+    (c,) = changes(acts)
+    assert (c.old, c.new) == (State.WAITING_FOR_VEHICLE, State.STANDBY)
+    assert c.text.startswith("rangeloc: standby")
+
+
+def test_px4_standby_streams_hold_only_with_valid_estimate_and_fresh_data() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=False, est=False)
+    assert (s.state, s.stream) == (State.STANDBY, Stream.NONE)
+    feed(s, 0.1, mode_ours=False, est=True)
+    assert (s.state, s.stream) == (State.STANDBY, Stream.HOLD)
+    s.tick(0.1 + SAFETY.max_data_age + 0.01)  # data stale: offer withdrawn (no latch: never engaged)
+    assert (s.state, s.stream) == (State.STANDBY, Stream.NONE)
+    assert s.latched is None
+
+
+def test_ardupilot_standby_streams_nothing() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=False, flavour="ardupilot", est=True)
+    assert (s.state, s.stream) == (State.STANDBY, Stream.NONE)
+
+
+def test_pilot_selects_mode_initialising_then_tracking() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=False)
+    acts = feed(s, 0.1, mode_ours=True)
+    assert (s.state, s.stream) == (State.INITIALISING, Stream.GUIDANCE)
+    assert [c.new for c in changes(acts)] == [State.INITIALISING]
+    feed(s, 0.2, mode_ours=True, converged=True)
+    assert (s.state, s.stream) == (State.TRACKING, Stream.GUIDANCE)
+    feed(s, 0.3, mode_ours=True, converged=False)  # re-initialised estimator
+    assert s.state == State.INITIALISING
+
+
+def test_engaged_without_estimate_holds_and_climbing_holds() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, est=False)
+    assert (s.state, s.stream, s.reason) == (State.INITIALISING, Stream.HOLD, "no estimate yet")
+    feed(s, 0.1, mode_ours=True, alt=3.0)
+    assert (s.state, s.stream, s.reason) == (State.INITIALISING, Stream.HOLD, "climbing")
+    feed(s, 0.2, mode_ours=True, alt=ALT - 1.0)
+    assert s.stream == Stream.GUIDANCE
+
+
+def test_pilot_mode_change_stops_at_once_and_never_reengages() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    assert s.state == State.TRACKING
+    acts = s.heartbeat(1.0, flavour="px4", mode_ours=False, armed=True, mode_name="POSCTL")
+    assert (s.state, s.stream) == (State.STANDBY, Stream.NONE)
+    (c,) = changes(acts)
+    assert "pilot" in c.reason and c.severity == 4
+    # everything fresh and valid again: a PX4 would accept hold setpoints, we still send none
+    for k in range(20):
+        feed(s, 1.1 + 0.1 * k, mode_ours=False)
+        assert s.stream == Stream.NONE
+    assert s.latched == "pilot"
+
+
+def test_ardupilot_pilot_reselecting_guided_is_their_choice() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, flavour="ardupilot", converged=True)
+    feed(s, 1.0, mode_ours=False, flavour="ardupilot")
+    assert s.stream == Stream.NONE
+    feed(s, 2.0, mode_ours=True, flavour="ardupilot", converged=True)
+    assert (s.state, s.stream) == (State.TRACKING, Stream.GUIDANCE)
+
+
+@pytest.mark.parametrize("stale", ["position", "range"])
+def test_stale_data_while_engaged_is_failsafe_and_latches(stale: str) -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    t = 0.4
+    s.heartbeat(t, flavour="px4", mode_ours=True, armed=True)
+    if stale == "position":
+        s.range_received(t)
+    else:
+        s.position(t, 0.0, 0.0, ALT)
+    s.tick(0.6)
+    assert (s.state, s.stream) == (State.FAILSAFE, Stream.NONE)
+    assert stale in s.reason
+    feed(s, 0.7, mode_ours=True, converged=True)  # fresh again: still stopped (resuming is a decision)
+    assert (s.state, s.stream) == (State.FAILSAFE, Stream.NONE)
+    feed(s, 0.8, mode_ours=False, converged=True)  # PX4 fell back: still no hold offer
+    assert s.stream == Stream.NONE
+
+
+def test_resume_after_failsafe_when_configured() -> None:
+    s = make(resume_after_failsafe=True)
+    feed(s, 0.0, mode_ours=True, converged=True)
+    s.tick(1.0)
+    assert s.state == State.FAILSAFE
+    feed(s, 1.5, mode_ours=False, converged=True)  # PX4 in its failsafe: offer setpoints again
+    assert (s.state, s.stream) == (State.STANDBY, Stream.HOLD)
+    feed(s, 1.6, mode_ours=True, converged=True)  # PX4 returned to OFFBOARD by itself
+    assert s.state == State.TRACKING
+
+
+def test_link_loss_while_engaged_is_failsafe_then_standby_latched() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    s.position(3.1, 0.0, 0.0, ALT)
+    s.range_received(3.1)  # data still flowing (range radio on its own link), heartbeats gone
+    s.tick(3.2)
+    assert (s.state, s.stream, s.reason) == (State.FAILSAFE, Stream.NONE, "link lost")
+    feed(s, 5.0, mode_ours=True, converged=True)  # link back
+    assert (s.state, s.stream) == (State.FAILSAFE, Stream.NONE)
+
+
+def test_link_loss_in_standby_is_waiting_for_vehicle_and_recovers() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=False)
+    s.tick(3.5)
+    assert s.state == State.WAITING_FOR_VEHICLE and s.latched is None
+    feed(s, 4.0, mode_ours=False)
+    assert (s.state, s.stream) == (State.STANDBY, Stream.HOLD)
+
+
+def test_disarm_clears_the_latch() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    feed(s, 1.0, mode_ours=False)
+    assert s.latched == "pilot"
+    feed(s, 2.0, mode_ours=False, armed=False)
+    assert s.latched is None and s.stream == Stream.HOLD
+
+
+def test_geofence_holds_and_stays_holding() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    feed(s, 0.1, mode_ours=True, converged=True, pos=(80.0, 70.0))  # 106 m from home
+    assert (s.state, s.stream) == (State.HOLDING, Stream.HOLD)
+    feed(s, 0.2, mode_ours=True, converged=True, pos=(10.0, 0.0))
+    assert s.state == State.HOLDING
+    feed(s, 0.3, mode_ours=False)  # the pilot takes it from there
+    assert (s.state, s.stream) == (State.STANDBY, Stream.NONE)
+
+
+def test_geofence_centre_is_home() -> None:
+    s = make()
+    s.home(0.0, 200.0, 0.0)
+    feed(s, 0.0, mode_ours=True, converged=True, pos=(250.0, 0.0))
+    assert s.state == State.TRACKING
+
+
+def test_shutdown_stops_everything() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    acts = s.shutdown(0.1, "SIGTERM")
+    assert (s.state, s.stream) == (State.STOPPED, Stream.NONE)
+    assert changes(acts)[0].reason == "SIGTERM"
+    feed(s, 0.2, mode_ours=True, converged=True)
+    assert s.state == State.STOPPED
+
+
+def test_wait_for_pilot_never_sends_commands() -> None:
+    s = make()
+    acts: list[object] = []
+    for k in range(50):
+        acts += feed(s, 0.1 * k, mode_ours=False, armed=False)
+    assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand | TakeoffCommand)]
+
+
+def test_auto_engage_px4_prestreams_then_engages_arms_once() -> None:
+    s = make("auto_engage", arm=True)
+    acts: list[object] = []
+    for k in range(10):  # 0.9 s of hold stream: too early for PX4
+        acts += feed(s, 0.1 * k, mode_ours=False, armed=False)
+    assert not [a for a in acts if isinstance(a, EngageCommand)]
+    acts = []
+    for k in range(10, 40):
+        acts += feed(s, 0.1 * k, mode_ours=False, armed=False)
+    engages = [a for a in acts if isinstance(a, EngageCommand)]
+    assert 1 <= len(engages) <= 2  # retried every 2 s
+    acts = feed(s, 4.0, mode_ours=True, armed=False)
+    assert any(isinstance(a, ArmCommand) for a in acts)
+    assert not any(isinstance(a, TakeoffCommand) for a in acts)  # PX4 climbs on vd
+    feed(s, 4.1, mode_ours=True, armed=True)
+    acts = feed(s, 5.0, mode_ours=False, armed=True)  # someone left: never re-enter
+    for k in range(50):
+        acts += feed(s, 5.1 + 0.1 * k, mode_ours=False, armed=True)
+    assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand)]
+
+
+def test_auto_engage_ardupilot_arms_and_takes_off_at_once() -> None:
+    s = make("auto_engage", arm=True, takeoff=True, takeoff_altitude=12.0)
+    acts = feed(s, 0.0, mode_ours=False, flavour="ardupilot", armed=False, alt=0.0)
+    assert any(isinstance(a, EngageCommand) for a in acts)
+    acts = feed(s, 0.5, mode_ours=True, flavour="ardupilot", armed=False, alt=0.0)
+    kinds = [type(a) for a in acts]
+    assert ArmCommand in kinds and TakeoffCommand in kinds
+    assert kinds.index(ArmCommand) < kinds.index(TakeoffCommand)
+    acts = feed(s, 3.0, mode_ours=True, flavour="ardupilot", armed=True, alt=5.0)
+    assert not any(isinstance(a, ArmCommand | TakeoffCommand) for a in acts)
+
+
+def test_every_change_is_recorded() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=False)
+    feed(s, 0.1, mode_ours=True, converged=True)
+    s.tick(1.0)
+    # the heartbeat comes before the estimate in this feed: initialising, then tracking
+    assert [c.new for c in s.changes] == [State.STANDBY, State.INITIALISING, State.TRACKING, State.FAILSAFE]
+
+
+def test_standoff_removes_inward_velocity_only() -> None:
+    # observer 6 m north of the target, flying south at 8 m/s: at most 1 m/s inward left
+    v, limited = limit_standoff((-8.0, 0.0), (6.0, 0.0), (0.0, 0.0), 5.0, horizon_s=1.0)
+    assert limited and v == pytest.approx((-1.0, 0.0))
+    # inside the circle: no inward part at all, tangential kept
+    v, limited = limit_standoff((-3.0, 4.0), (4.0, 0.0), (0.0, 0.0), 5.0)
+    assert limited and v == pytest.approx((0.0, 4.0))
+    # outward or far: untouched
+    assert limit_standoff((8.0, 0.0), (6.0, 0.0), (0.0, 0.0), 5.0) == ((8.0, 0.0), False)
+    assert limit_standoff((-8.0, 0.0), (60.0, 0.0), (0.0, 0.0), 5.0) == ((-8.0, 0.0), False)
+    v, _ = limit_standoff((-8.0, 0.0), (math.nan, 0.0), (0.0, 0.0), 5.0)
+    assert v == (-8.0, 0.0)
