@@ -39,7 +39,7 @@ def build_parser(prog: str = "rangeloc-sim") -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the target and sensor randomness")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S s of vehicle time (default: never)")
-    p.add_argument("--quiet", action="store_true", help="only the start line")
+    p.add_argument("--quiet", action="store_true", help="no log but the start and the stop lines")
     p.add_argument("--verbose", action="store_true", help="log every command and mode change received")
     return p
 
@@ -93,7 +93,8 @@ async def run(args: argparse.Namespace, endpoints: list[Endpoint], range_endpoin
         if truth is not None:
             truth.close()
         bad = sum(lk.bad for lk in vehicle.links)
-        log(f"stopped at t={vehicle.t:.2f} s; {vehicle.ranges_sent} ranges sent; {bad} bad datagrams dropped")
+        print(f"rangeloc-sim: stopped at t={vehicle.t:.2f} s; {vehicle.ranges_sent} ranges sent; "
+              f"{bad} bad datagrams dropped", file=sys.stderr, flush=True)
     return 0
 
 
