@@ -219,6 +219,7 @@ class GuidanceConfig:
     standoff_min: float = 15.0  # m, band strategy: inner edge of the range band
     range_max: float = 40.0  # m, band strategy: outer edge of the range band
     band_hysteresis: float = 2.0  # m, band strategy: no chattering at the edges
+    band_reach_share: float = 0.5  # band strategy: share of the fastest possible range change it asks for
 
     def __post_init__(self) -> None:
         require(self.speed > 0 and math.isfinite(self.speed), "speed", "must be > 0")
@@ -227,240 +228,22 @@ class GuidanceConfig:
         require(self.orbit_radius > 0, "orbit_radius", "must be > 0")
         require(0 < self.standoff_min < self.range_max, "range_max", "must be > standoff_min > 0")
         require(self.band_hysteresis >= 0, "band_hysteresis", "must be >= 0")
+        require(2 * self.band_hysteresis < self.range_max - self.standoff_min, "band_hysteresis",
+                "must be < (range_max - standoff_min) / 2")
+        require(0 < self.band_reach_share < 1, "band_reach_share", "must be in (0, 1)")
 
 
 # --- the live service (rangeloc-mav run): the sections below belong to AppConfig ----------------
 
-# mavutil-style connection strings the service accepts (a serial device is a path or COMn).
-_NET_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
-
-
 def check_link_url(url: str, key: str) -> None:
-    """Raise ConfigError(key) unless url is `scheme:host:port` (udpin/udpout/udp/tcp/tcpin/udpbcast)
-    or a serial device (`/dev/...`, `COMn`)."""
-    if url.startswith("/") or (url.upper().startswith("COM") and url[3:].isdigit()):
-        return
-    parts = url.split(":")
-    if parts[0] not in _NET_SCHEMES:
-        raise ConfigError(
-            key, f"{url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device"
-        )
-    if len(parts) != 3 or not parts[2].isdigit() or not 0 < int(parts[2]) < 65536:
-        raise ConfigError(key, f"{url!r}: expected {parts[0]}:HOST:PORT with a port in 1..65535")
+    """Raise ConfigError(key) unless url is a link URL the transports open (udpin:/udpout:/tcp:HOST:PORT,
+    serial:/dev/ttyX:BAUD or /dev/ttyX[,BAUD])."""
+    from rangeloc_mav.mavlink.transport import parse_url  # lazy: the config stays free of I/O modules
 
-
-def _check_id(value: int | None, key: str, low: int = 1) -> None:
-    require(value is None or low <= value <= 255, key, f"must be in {low}..255")
-
-
-@dataclass(frozen=True)
-class LinkConfig:
-    """The autopilot link."""
-
-    url: str = "udpin:127.0.0.1:14540"  # mavutil-style: udpin:/udpout:/tcp:HOST:PORT or a serial device
-    baud: int = 57600  # serial only, bit/s
-
-    def __post_init__(self) -> None:
-        check_link_url(self.url, "url")
-        require(self.baud > 0, "baud", "must be > 0")
-
-
-@dataclass(frozen=True)
-class RangeLinkConfig:
-    """An optional separate link for a ranging radio with its own MAVLink ids."""
-
-    url: str | None = None  # None: ranges arrive on the autopilot link
-    baud: int = 57600  # serial only, bit/s
-
-    def __post_init__(self) -> None:
-        if self.url is not None:
-            check_link_url(self.url, "url")
-        require(self.baud > 0, "baud", "must be > 0")
-
-
-@dataclass(frozen=True)
-class RangeSourceConfig:
-    """Which DISTANCE_SENSOR stream carries the ranges to the target (not the downward rangefinder)."""
-
-    system_id: int | None = None  # None: the autopilot's system id
-    component_id: int = 158  # the ranging radio's component id
-    sensor_id: int = 7  # DISTANCE_SENSOR.id
-
-    def __post_init__(self) -> None:
-        _check_id(self.system_id, "system_id")
-        _check_id(self.component_id, "component_id")
-        _check_id(self.sensor_id, "sensor_id", low=0)
-
-
-@dataclass(frozen=True)
-class AutopilotConfig:
-    """The vehicle: whose heartbeats count (a GCS heartbeat is not the vehicle's)."""
-
-    system_id: int = 1
-    component_id: int = 1  # MAV_COMP_ID_AUTOPILOT1
-    flavour: Literal["auto", "px4", "ardupilot"] = "auto"  # auto: from HEARTBEAT.autopilot
-
-    def __post_init__(self) -> None:
-        _check_id(self.system_id, "system_id")
-        _check_id(self.component_id, "component_id")
-
-
-@dataclass(frozen=True)
-class IdentityConfig:
-    """The service's own MAVLink ids."""
-
-    system_id: int | None = None  # None: the vehicle's system id (autopilot.system_id)
-    component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
-
-    def __post_init__(self) -> None:
-        _check_id(self.system_id, "system_id")
-        _check_id(self.component_id, "component_id")
-
-
-@dataclass(frozen=True)
-class ServiceGuidanceConfig(GuidanceConfig):
-    """GuidanceConfig plus what the live setpoint stream needs."""
-
-    setpoint_rate: float = 10.0  # Hz, SET_POSITION_TARGET_LOCAL_NED stream rate (PX4 needs > 2)
-    altitude: float = 15.0  # m above home, held with a P controller on vd
-    altitude_gain: float = 0.5  # 1/s, vd = gain * altitude error
-    max_vertical_speed: float = 1.5  # m/s, |vd| limit of the altitude controller
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        require(5.0 <= self.setpoint_rate <= 100.0, "setpoint_rate", "must be in [5, 100] Hz")
-        require(0.0 < self.altitude <= 1000.0, "altitude", "must be in (0, 1000] m")
-        require(self.altitude_gain > 0, "altitude_gain", "must be > 0")
-        require(self.max_vertical_speed > 0, "max_vertical_speed", "must be > 0")
-
-    def core(self) -> GuidanceConfig:
-        """The plain GuidanceConfig the Localiser takes."""
-        names = {f.name for f in dataclasses.fields(GuidanceConfig)}
-        return GuidanceConfig(**{n: getattr(self, n) for n in names})
-
-
-@dataclass(frozen=True)
-class EngagementConfig:
-    """When the service may take the vehicle. Default: only when the pilot/GCS selects the mode."""
-
-    policy: Literal["wait_for_pilot", "auto_engage"] = "wait_for_pilot"
-    arm: bool = False  # auto_engage only: arm the vehicle
-    takeoff: bool = False  # auto_engage only: take off to takeoff_altitude (needs arm)
-    takeoff_altitude: float = 15.0  # m above home
-    resume_after_failsafe: bool = False  # resume commanding by itself after stale data / link loss
-
-    def __post_init__(self) -> None:
-        auto = self.policy == "auto_engage"
-        require(auto or not self.arm, "arm", "arm: true needs policy: auto_engage")
-        require(auto or not self.takeoff, "takeoff", "takeoff: true needs policy: auto_engage")
-        require(self.arm or not self.takeoff, "takeoff", "takeoff: true needs arm: true")
-        require(0.0 < self.takeoff_altitude <= 1000.0, "takeoff_altitude", "must be in (0, 1000] m")
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """Rules that stop commanding."""
-
-    geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds
-    min_standoff: float = 5.0  # m from the target estimate; inward velocity is removed inside it
-    max_data_age: float = 0.5  # s, position or range data older than this stops commanding
-    link_timeout: float = 3.0  # s without an autopilot HEARTBEAT = link lost
-
-    def __post_init__(self) -> None:
-        require(self.geofence_radius > 0, "geofence_radius", "must be > 0")
-        require(self.min_standoff >= 0, "min_standoff", "must be >= 0")
-        require(0 < self.max_data_age <= 10.0, "max_data_age", "must be in (0, 10] s")
-        require(self.link_timeout > 1.0, "link_timeout", "must be > 1 s (heartbeats come at 1 Hz)")
-
-
-@dataclass(frozen=True)
-class LoggingConfig:
-    """tlog files (one per run, named by UTC start time) and the stderr log level."""
-
-    tlog_dir: str | None = "tlogs"  # directory (created); None: no tlog
-    tlog_max_file_bytes: int = 64 * 1024 * 1024  # a file above this is closed and a new one started
-    tlog_max_total_bytes: int = 1024 * 1024 * 1024  # oldest tlogs are deleted above this
-    tlog_min_free_bytes: int = 256 * 1024 * 1024  # below this free space tlog writing stops
-    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
-
-    def __post_init__(self) -> None:
-        require(self.tlog_max_file_bytes >= 4096, "tlog_max_file_bytes", "must be >= 4096")
-        require(
-            self.tlog_max_total_bytes >= self.tlog_max_file_bytes,
-            "tlog_max_total_bytes",
-            "must be >= tlog_max_file_bytes",
-        )
-        require(self.tlog_min_free_bytes >= 0, "tlog_min_free_bytes", "must be >= 0")
-
-
-@dataclass(frozen=True)
-class SigningConfig:
-    """MAVLink 2 signing (pymavlink backend only)."""
-
-    key_file: str | None = None  # file holding the 32-byte key (raw, or 64 hex digits); None: unsigned
-
-    def __post_init__(self) -> None:
-        require(self.key_file is None or bool(self.key_file), "key_file", "must not be empty")
-
-
-@dataclass(frozen=True)
-class AppConfig:
-    """Everything `rangeloc-mav run` needs; built once by load_app_config."""
-
-    link: LinkConfig = field(default_factory=LinkConfig)
-    range_link: RangeLinkConfig = field(default_factory=RangeLinkConfig)
-    range_source: RangeSourceConfig = field(default_factory=RangeSourceConfig)
-    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
-    identity: IdentityConfig = field(default_factory=IdentityConfig)
-    guidance: ServiceGuidanceConfig = field(default_factory=ServiceGuidanceConfig)
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
-    engagement: EngagementConfig = field(default_factory=EngagementConfig)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
-    logging: LoggingConfig = field(default_factory=LoggingConfig)
-    signing: SigningConfig = field(default_factory=SigningConfig)
-    backend: Literal["pymavlink"] = "pymavlink"  # the link implementation (one interface)
-    # SITL only: the simulated vehicle's clock runs this many times faster than the wall clock;
-    # every service timer (setpoint rate, heartbeat, timeouts) is scaled to the vehicle's clock.
-    time_scale: float = 1.0
-
-    def __post_init__(self) -> None:
-        require(0.1 <= self.time_scale <= 50.0, "time_scale", "must be in [0.1, 50]")
-        if self.range_link.url is not None:
-            require(self.range_link.url != self.link.url, "range_link.url", "must differ from link.url")
-
-    @property
-    def own_system_id(self) -> int:
-        return self.autopilot.system_id if self.identity.system_id is None else self.identity.system_id
-
-    @property
-    def range_system_id(self) -> int:
-        sid = self.range_source.system_id
-        return self.autopilot.system_id if sid is None else sid
-
-
-def load_app_config(path: str | Path) -> AppConfig:
-    """Read and validate the service config; ConfigError names the dotted key."""
-    return from_mapping(AppConfig, load_yaml(path))
-
-
-# --- the live service (rangeloc-mav run): the sections below belong to AppConfig ----------------
-
-# mavutil-style connection strings the service accepts (a serial device is a path or COMn).
-_NET_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
-
-
-def check_link_url(url: str, key: str) -> None:
-    """Raise ConfigError(key) unless url is `scheme:host:port` (udpin/udpout/udp/tcp/tcpin/udpbcast)
-    or a serial device (`/dev/...`, `COMn`)."""
-    if url.startswith("/") or (url.upper().startswith("COM") and url[3:].isdigit()):
-        return
-    parts = url.split(":")
-    if parts[0] not in _NET_SCHEMES:
-        raise ConfigError(
-            key, f"{url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device"
-        )
-    if len(parts) != 3 or not parts[2].isdigit() or not 0 < int(parts[2]) < 65536:
-        raise ConfigError(key, f"{url!r}: expected {parts[0]}:HOST:PORT with a port in 1..65535")
+    try:
+        parse_url(url)
+    except ValueError as exc:
+        raise ConfigError(key, str(exc)) from None
 
 
 def _check_id(value: int | None, key: str, low: int = 1) -> None:

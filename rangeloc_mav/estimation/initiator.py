@@ -170,7 +170,8 @@ class RingBank:
         xs = np.array([f.x[:2] for f in self.filters]) - b.x[:2]
         ps = np.array([f.P[:2, :2] for f in self.filters]) + b.P[:2, :2]
         det = ps[:, 0, 0] * ps[:, 1, 1] - ps[:, 0, 1] ** 2
-        d2 = (ps[:, 1, 1] * xs[:, 0] ** 2 - 2 * ps[:, 0, 1] * xs[:, 0] * xs[:, 1] + ps[:, 0, 0] * xs[:, 1] ** 2)
+        dn, de = xs[:, 0], xs[:, 1]
+        d2 = ps[:, 1, 1] * dn**2 - 2 * ps[:, 0, 1] * dn * de + ps[:, 0, 0] * de**2
         d2 = d2 / np.maximum(det, 1e-300)
         return float(self.weights[d2 <= 9.0].sum())
 

@@ -143,7 +143,8 @@ class TargetTracker:
         """One range, with the observer's position at m.time_s (local NED north, east, m)."""
         cfg = self.config
         reason = check_range(m, cfg.min_range, cfg.max_range)
-        if reason is None and not (math.isfinite(observer_position[0]) and math.isfinite(observer_position[1])):
+        on, oe = observer_position
+        if reason is None and not (math.isfinite(on) and math.isfinite(oe)):
             reason = "observer position not finite"
         if reason is not None:
             return self._reject(Rejection(m.time_s, reason, m.range_m), count_toward_reinit=False)
@@ -166,6 +167,8 @@ class TargetTracker:
             self._ekf.predict(m.time_s)
             ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
             health = self._ekf.health(cfg.max_position_sigma) if ok else None
+        if not ok and math.isnan(nis):  # NaN in the filter, not an outlier
+            return self._start(m, obs, sigma, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
         if not ok:
             if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
                 return self._start(m, obs, sigma, cfg.init.reinit_mode, "too many consecutive rejections")
@@ -189,7 +192,8 @@ class TargetTracker:
         return TrackerUpdate(False, rejection, self._estimate(None), False)
 
     def _start(
-        self, m: RangeMeasurement, obs: tuple[float, float], sigma: float, mode: str, reinit_reason: str | None
+        self, m: RangeMeasurement, obs: tuple[float, float], sigma: float, mode: str,
+        reinit_reason: str | None,
     ) -> TrackerUpdate:
         """(Re)start from measurement m: a ring bank around it, or the prior updated with it."""
         cfg = self.config

@@ -1,0 +1,387 @@
+"""Range-only estimator: EKF algebra, gating, health, re-initialisation, ring bank, closed loop.
+
+Every random number is seeded. The closed-loop simulation here is deliberately tiny and local
+(observer kinematics + constant-velocity target + gaussian ranges) so the estimator is tested on
+its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from statistics import NormalDist
+
+import numpy as np
+import pytest
+from filterpy.kalman import ExtendedKalmanFilter
+
+from rangeloc_mav.config import EstimatorConfig, InitConfig
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
+from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
+from rangeloc_mav.guidance import optimal_heading
+
+DT = 0.1
+SIGMAS = np.zeros(1000)  # position sigma per step of the last _circle_run (for the gap test)
+PRIOR_POS, PRIOR_VEL = 2.0, 0.5  # m, m/s: the NEES runs start from a prior this good
+
+
+def chi2_band(dof: int, prob: float = 0.95) -> tuple[float, float]:
+    """Two-sided chi-square(dof) interval (Wilson-Hilferty; accurate to <0.1% for dof >= 100)."""
+    z = NormalDist().inv_cdf(0.5 * (1.0 + prob))
+    c = 2.0 / (9.0 * dof)
+    return dof * (1 - c - z * math.sqrt(c)) ** 3, dof * (1 - c + z * math.sqrt(c)) ** 3
+
+
+def prior_config(position: tuple[float, float], sigma: float, vel: tuple[float, float], vsig: float,
+                 **kw: float) -> EstimatorConfig:
+    init = InitConfig(mode="prior", position=position, position_sigma=sigma, velocity=vel,
+                      velocity_sigma=vsig)
+    return EstimatorConfig(init=init, **kw)
+
+
+# --- the EKF algebra ----------------------------------------------------------------------------
+
+
+def test_chi2_quantile_known_values() -> None:
+    assert chi2_1_quantile(0.95) == pytest.approx(3.841459, abs=1e-5)
+    assert chi2_1_quantile(0.99) == pytest.approx(6.634897, abs=1e-5)
+    assert chi2_1_quantile(0.9999) == pytest.approx(15.136705, abs=1e-4)
+
+
+def test_process_noise_is_cwna() -> None:
+    q, dt = 0.3, 0.7
+    qm = process_noise(q, dt)
+    assert qm[0, 0] == pytest.approx(q * dt**3 / 3) and qm[1, 1] == pytest.approx(q * dt**3 / 3)
+    assert qm[0, 2] == pytest.approx(q * dt**2 / 2) and qm[3, 1] == pytest.approx(q * dt**2 / 2)
+    assert qm[2, 2] == pytest.approx(q * dt) and qm[0, 1] == 0.0 and qm[0, 3] == 0.0
+    np.testing.assert_allclose(qm, qm.T)
+
+
+def test_matches_filterpy_generic_predict_update() -> None:
+    rng = np.random.default_rng(3)
+    x0 = np.array([3.0, -4.0, 1.0, 0.5])
+    a = rng.normal(size=(4, 4))
+    p0 = a @ a.T + np.eye(4)
+    ours = RangeEKF(x0, p0, 0.0, q=0.2)
+    ref = ExtendedKalmanFilter(dim_x=4, dim_z=1)
+    ref.x, ref.P, ref.R = x0.reshape(4, 1).copy(), p0.copy(), np.array([[1.5**2]])
+    t = 0.0
+    for k in range(50):
+        dt = 0.05 + 0.1 * (k % 3)
+        t += dt
+        obs = (30.0 * math.cos(0.2 * t), 30.0 * math.sin(0.2 * t))
+        z = float(rng.uniform(20, 40))
+        ours.predict(t)
+        ok, _, _ = ours.update(z, 1.5, obs)
+        assert ok
+        ref.F, ref.Q = transition(dt), process_noise(0.2, dt)
+        ref.predict()
+
+        def hx(x: np.ndarray, o: tuple[float, float] = obs) -> np.ndarray:
+            return np.array([[math.hypot(x[0, 0] - o[0], x[1, 0] - o[1])]])
+
+        def jac(x: np.ndarray, o: tuple[float, float] = obs) -> np.ndarray:
+            d = math.hypot(x[0, 0] - o[0], x[1, 0] - o[1])
+            return np.array([[(x[0, 0] - o[0]) / d, (x[1, 0] - o[1]) / d, 0.0, 0.0]])
+
+        ref.update(np.array([[z]]), jac, hx)
+        np.testing.assert_allclose(ours.x, ref.x.ravel(), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=1e-9, atol=1e-9)
+
+
+def test_gated_update_leaves_state_and_health_detects_problems() -> None:
+    f = RangeEKF(np.array([0.0, 0.0, 0.0, 0.0]), np.eye(4), 0.0, q=0.1)
+    x, p = f.x.copy(), f.P.copy()
+    ok, nis, _ = f.update(100.0, 1.0, (50.0, 0.0), gate=chi2_1_quantile(0.9999))
+    assert not ok and nis > 1000
+    np.testing.assert_array_equal(f.x, x)
+    np.testing.assert_array_equal(f.P, p)
+    assert f.health(1e4) is None
+    f.kf.P = np.diag([1e-12, 1e-12, 1.0, 1.0])
+    assert f.health(1e4) == "covariance collapsed"
+    f.kf.P = np.diag([1e9, 1e9, 1.0, 1.0])
+    assert f.health(1e4) == "covariance exploded"
+    f.kf.P = np.diag([1.0, -1.0, 1.0, 1.0])
+    assert f.health(1e4) == "covariance not positive definite"
+    f.kf.P = np.eye(4)
+    f.kf.x = np.array([np.nan, 0.0, 0.0, 0.0])
+    assert f.health(1e4) == "state or covariance not finite"
+
+
+# --- the tracker's rules ------------------------------------------------------------------------
+
+
+def _started_tracker() -> TargetTracker:
+    cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0)
+    tr = TargetTracker(cfg)
+    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
+    return tr
+
+
+@pytest.mark.parametrize(
+    ("range_m", "sigma", "reason"),
+    [
+        (math.nan, None, "range not finite"),
+        (math.inf, None, "range not finite"),
+        (-3.0, None, "range not positive"),
+        (0.0, None, "range not positive"),
+        (0.5, None, "range below sensor minimum"),
+        (501.0, None, "range above sensor maximum"),
+        (40.0, -1.0, "sigma not positive and finite"),
+        (40.0, math.nan, "sigma not positive and finite"),
+    ],
+)
+def test_invalid_ranges_rejected_before_the_filter(
+    range_m: float, sigma: float | None, reason: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tr = _started_tracker()
+    f = tr.filter
+    assert f is not None
+    x, p, t = f.x.copy(), f.P.copy(), f.time_s
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise AssertionError("an invalid range reached the filter")
+
+    monkeypatch.setattr(RangeEKF, "predict", boom)
+    monkeypatch.setattr(RangeEKF, "update", boom)
+    monkeypatch.setattr(f.kf, "predict", boom)
+    monkeypatch.setattr(f.kf, "update", boom)
+    for _ in range(30):  # many in a row: garbage readings must not trigger re-initialisation
+        u = tr.process(RangeMeasurement(1.0, range_m, sigma), (40.0, 1.0))
+        assert not u.accepted and u.rejection is not None and u.rejection.reason == reason
+        assert not u.reinitialised and u.estimate is not None
+    assert tr.rejected == 30 and tr.accepted == 1 and tr.rejections_by_reason == {reason: 30}
+    assert tr.reinitialisations == 0 and tr.filter is f
+    np.testing.assert_array_equal(f.x, x)
+    np.testing.assert_array_equal(f.P, p)
+    assert f.time_s == t
+
+
+def test_nonfinite_observer_and_time_rejected() -> None:
+    tr = _started_tracker()
+    u = tr.process(RangeMeasurement(1.0, 40.0), (math.nan, 0.0))
+    assert u.rejection.reason == "observer position not finite"
+    assert tr.process(RangeMeasurement(math.inf, 40.0), (40.0, 0.0)).rejection.reason == "time not finite"
+    assert tr.rejected == 2
+
+
+def test_invalid_first_range_gives_no_estimate() -> None:
+    tr = TargetTracker(EstimatorConfig())
+    u = tr.process(RangeMeasurement(0.0, math.nan), (0.0, 0.0))
+    assert not u.accepted and u.estimate is None and tr.mode == "empty"
+
+
+def test_time_backwards_and_long_gap_reinitialise() -> None:
+    tr = _started_tracker()
+    assert tr.process(RangeMeasurement(0.1, 40.0), (40.0, 2.0)).accepted
+    u = tr.process(RangeMeasurement(0.05, 40.0), (40.0, 4.0))  # autopilot reboot: time_boot_ms restarts
+    assert u.accepted and u.reinitialised and tr.reinitialisations == 1
+    assert tr.last_reinit_reason == "time went backwards" and tr.time_s == 0.05
+    assert tr.mode == "ring"  # default reinit_mode
+    u = tr.process(RangeMeasurement(0.05 + 31.0, 40.0), (40.0, 4.0))
+    assert u.reinitialised and tr.last_reinit_reason == "gap longer than max_predict_gap"
+
+
+def test_consecutive_rejections_reinitialise() -> None:
+    tr = _started_tracker()
+    n = tr.config.max_consecutive_rejections
+    for k in range(1, n):
+        u = tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0))  # 100 m off: gated
+        assert not u.accepted and u.rejection.reason == GATE_REASON and u.rejection.nis > 1000
+    u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0))
+    assert u.accepted and u.reinitialised and tr.last_reinit_reason == "too many consecutive rejections"
+    assert tr.rejections_by_reason == {GATE_REASON: n - 1} and tr.mode == "ring"
+
+
+def test_nan_in_filter_reinitialises() -> None:
+    tr = _started_tracker()
+    tr.filter.kf.P = np.full((4, 4), np.nan)
+    u = tr.process(RangeMeasurement(0.1, 40.0), (40.0, 0.0))
+    assert u.reinitialised and tr.last_reinit_reason.startswith("unhealthy") and u.estimate.healthy
+
+
+def test_prior_without_position_falls_back_to_ring() -> None:
+    tr = TargetTracker(EstimatorConfig(init=InitConfig(mode="prior", position=None)))
+    u = tr.process(RangeMeasurement(0.0, 50.0), (0.0, 0.0))
+    assert u.accepted and tr.mode == "ring" and not u.reinitialised
+    assert math.hypot(*u.estimate.position) == pytest.approx(50.0)
+
+
+def test_estimate_at_predicts_without_changing_state() -> None:
+    tr = _started_tracker()
+    f = tr.filter
+    x, p = f.x.copy(), f.P.copy()
+    e0, e1 = tr.estimate_at(0.0), tr.estimate_at(2.0)
+    assert e1.time_s == 2.0 and e1.position_sigma_m > e0.position_sigma_m
+    np.testing.assert_array_equal(f.x, x)
+    np.testing.assert_array_equal(f.P, p)
+
+
+# --- closed-loop simulation ---------------------------------------------------------------------
+
+
+def _circle_run(
+    seed: int, moving: bool, q_true: float, cfg_q: float, steps: int, outliers: float = 0.0,
+    gap: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, TargetTracker]:
+    """Observer on a 40 m circle (10 m/s) around the target's nominal track; prior init drawn from
+    the prior itself (so the filter is consistent from the start). Returns NEES per step (NaN where
+    no update), position error per step, and the tracker."""
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.0, 1.0, steps)
+    bad = rng.random(steps) < outliers
+    x = np.array([0.0, 0.0, 2.0, -1.0]) if moving else np.zeros(4)
+    p0 = np.diag([PRIOR_POS**2, PRIOR_POS**2, PRIOR_VEL**2, PRIOR_VEL**2])
+    x0 = x + rng.multivariate_normal(np.zeros(4), p0)
+    cfg = prior_config((x0[0], x0[1]), PRIOR_POS, (x0[2], x0[3]), PRIOR_VEL, q=cfg_q)
+    tr = TargetTracker(cfg)
+    qd, f = process_noise(q_true, DT), transition(DT)
+    nees = np.full(steps, np.nan)
+    err = np.zeros(steps)
+    for k in range(steps):
+        t = k * DT
+        if k > 0:
+            x = f @ x + (rng.multivariate_normal(np.zeros(4), qd) if q_true > 0 else 0.0)
+        c = (x[0] + 40.0 * math.cos(0.25 * t), x[1] + 40.0 * math.sin(0.25 * t)) if moving else (
+            40.0 * math.cos(0.25 * t), 40.0 * math.sin(0.25 * t))
+        if gap is not None and gap[0] <= t < gap[1]:
+            e = tr.estimate_at(t)
+        else:
+            z = math.hypot(c[0] - x[0], c[1] - x[1]) + noise[k] + (50.0 if bad[k] else 0.0)
+            e = tr.process(RangeMeasurement(t, z), c).estimate
+        d = x - np.array([*e.position, *e.velocity])
+        nees[k] = d @ np.linalg.solve(e.covariance, d)
+        err[k] = math.hypot(d[0], d[1])
+        SIGMAS[k] = e.position_sigma_m
+    return nees, err, tr
+
+
+def _nees_runs(moving: bool, runs: int, steps: int) -> np.ndarray:
+    q = 0.05 if moving else 1e-3  # the "stationary" target random-walks with a tiny q, as modelled
+    return np.array([_circle_run(1000 + i, moving, q, q, steps)[0] for i in range(runs)])
+
+
+def _fraction_inside(nees: np.ndarray, start: int) -> float:
+    runs = nees.shape[0]
+    mean = nees[:, start:].mean(axis=0)
+    lo, hi = chi2_band(4 * runs)
+    return float(np.mean((mean >= lo / runs) & (mean <= hi / runs)))
+
+
+def test_nees_consistency_stationary() -> None:
+    # 40 s on a 40 m circle at 0.25 rad/s; "after convergence" = after 15 s (0.6 of a loop)
+    nees = _nees_runs(False, 100, 400)
+    inside = _fraction_inside(nees, 150)
+    assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
+
+
+def test_nees_moving_target_mean_close_to_dof() -> None:
+    # what the moving-target EKF does achieve: mean NEES within 25% of 4 after 5 s
+    nees = _nees_runs(True, 100, 300)
+    assert 3.5 <= float(nees[:, 50:].mean()) <= 5.0
+
+
+@pytest.mark.xfail(strict=True, reason="measured 78% of steps inside (mean NEES 4.3-4.9 at 10-40 s): "
+                   "the plain EKF is ~10-20% overconfident on a moving target")
+def test_nees_consistency_moving() -> None:
+    nees = _nees_runs(True, 100, 300)
+    inside = _fraction_inside(nees, 50)
+    assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
+
+
+def test_outliers_raise_final_rmse_by_at_most_20_percent() -> None:
+    runs, steps = 100, 300
+    clean = np.array([_circle_run(2000 + i, True, 0.05, 0.05, steps)[1][-1] for i in range(runs)])
+    dirty_runs = [_circle_run(2000 + i, True, 0.05, 0.05, steps, outliers=0.05) for i in range(runs)]
+    dirty = np.array([r[1][-1] for r in dirty_runs])
+    rmse_c, rmse_d = math.sqrt(np.mean(clean**2)), math.sqrt(np.mean(dirty**2))
+    assert rmse_d <= 1.2 * rmse_c, (rmse_c, rmse_d)
+    gated = sum(r[2].rejections_by_reason.get(GATE_REASON, 0) for r in dirty_runs)
+    assert gated >= 0.04 * runs * steps  # the +50 m readings were gated, not absorbed
+    assert all(r[2].reinitialisations == 0 for r in dirty_runs)
+
+
+def test_three_second_gap_predicts_only_and_recovers() -> None:
+    steps = 300
+    nees, err, tr = _circle_run(7, True, 0.05, 0.05, steps, gap=(10.0, 13.0))
+    sig = SIGMAS[:steps].copy()
+    assert tr.accepted == steps - 30 and tr.rejected == 0 and tr.reinitialisations == 0
+    assert np.all(np.diff(sig[100:130]) > 0)  # predicting only: the uncertainty grows every step
+    assert sig[129] > 1.5 * sig[99]
+    assert err[-1] < 2.0 and sig[-1] < sig[129]  # recovered after the gap
+    assert np.nanmean(nees[200:]) < 8.0
+
+
+# --- ring initialisation with the guidance law flying on the estimate ---------------------------
+
+
+def _ring_run(seed: int, random_target: bool, t_end: float, sigma_r: float = 1.0) -> np.ndarray:
+    """The paper's start geometry (observer (20, 50), heading 0, 20 m/s, 1 rad/s, Ts 0.1 s) with the
+    law flying on the tracker's estimate. Returns the position error per step."""
+    rng = np.random.default_rng(seed)
+    obs, heading, speed, rate = np.array([20.0, 50.0]), 0.0, 20.0, 1.0
+    if random_target:
+        d, b = rng.uniform(50.0, 200.0), rng.uniform(-math.pi, math.pi)
+        tgt = obs + d * np.array([math.cos(b), math.sin(b)])
+        th = rng.uniform(-math.pi, math.pi)
+    else:
+        tgt, th = np.array([0.0, 0.0]), 0.54
+    vt = 5.83 * np.array([math.cos(th), math.sin(th)])
+    tr = TargetTracker(EstimatorConfig(sigma_r=sigma_r))
+    steps = round(t_end / DT) + 1
+    err = np.zeros(steps)
+    for k in range(steps):
+        z = math.hypot(*(obs - tgt)) + rng.normal(0.0, sigma_r)
+        e = tr.process(RangeMeasurement(k * DT, z), (float(obs[0]), float(obs[1]))).estimate
+        err[k] = math.hypot(e.position[0] - tgt[0], e.position[1] - tgt[1])
+        rel = (obs[0] - e.position[0], obs[1] - e.position[1])
+        heading = optimal_heading(rel, (e.velocity[0] * DT, e.velocity[1] * DT), heading, speed, DT, rate)
+        obs = obs + speed * DT * np.array([math.cos(heading), math.sin(heading)])
+        tgt = tgt + vt * DT
+    return err
+
+
+def _converged_within(err: np.ndarray, limit: float = 2.0, hold: int = 10) -> bool:
+    """Error below limit for `hold` consecutive steps (1 s) somewhere in the run."""
+    below = (err < limit).astype(int)
+    return bool((np.convolve(below, np.ones(hold, dtype=int), "valid") == hold).any())
+
+
+def test_ring_init_converges_from_paper_geometry() -> None:
+    ok = [_converged_within(_ring_run(3000 + i, False, 15.0)) for i in range(100)]
+    assert sum(ok) >= 95, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 15 s"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured ~50/100: the one-step law drifts away from far targets "
+                   "(final ranges 150-400 m), so the geometry limits the error to its sigma of 3-10 m")
+def test_ring_init_converges_target_anywhere_50_200m() -> None:
+    ok = [_converged_within(_ring_run(4000 + i, True, 30.0)) for i in range(100)]
+    assert sum(ok) >= 90, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 30 s"
+
+
+def test_straight_path_keeps_the_mirror_alive() -> None:
+    """Observer flying a straight line: the target and its mirror give the same ranges, so the bank
+    must not collapse, and the estimate must be a point on the ring (a hypothesis), not the mean of
+    the mirror pair, which lies on the observer's line."""
+    rng = np.random.default_rng(11)
+    tgt = np.array([0.0, 40.0])  # 40 m east of the observer's line (east = 0)
+    tr = TargetTracker(EstimatorConfig())
+    for k in range(100):
+        obs = (-50.0 + 10.0 * k * DT, 0.0)
+        z = math.hypot(obs[0] - tgt[0], obs[1] - tgt[1]) + rng.normal(0.0, 1.0)
+        e = tr.process(RangeMeasurement(k * DT, z), obs).estimate
+    assert tr.mode == "ring"  # not collapsed: the path never turned
+    # the estimate is a hypothesis on the ring (with unknown velocity a straight path leaves more
+    # than the mirror open), not the mean of the mirror pair, which lies near the observer's line
+    est_range = math.hypot(e.position[0] - obs[0], e.position[1] - obs[1])
+    assert abs(est_range - math.hypot(*(np.array(obs) - tgt))) < 3.0
+    assert abs(e.position[1]) > 20.0
+    assert not e.converged  # the mixture covariance carries the other modes
+
+
+def test_tracker_update_is_frozen() -> None:
+    u = _started_tracker().process(RangeMeasurement(0.1, 40.0), (40.0, 1.0))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        u.accepted = False  # type: ignore[misc]
