@@ -89,6 +89,13 @@ class Peer:
     next_due: dict[int, float] = field(default_factory=dict)  # msgid -> vehicle time
 
 
+def _reset_parser(parser: mavlink.MAVLink) -> None:
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+
+
 class Link(asyncio.DatagramProtocol):
     """One UDP socket. `component` is the sender id (1 = autopilot, 158 = the ranging radio)."""
 
@@ -146,11 +153,16 @@ class Link(asyncio.DatagramProtocol):
             return  # a dropped link hears nothing
         self.received += 1
         peer = self.peer(addr)
+        if peer.parser.buf_index < len(peer.parser.buf):
+            # UDP carries whole frames: what is left of the last datagram was truncated; drop it so it
+            # cannot swallow this one
+            self.bad += 1
+            _reset_parser(peer.parser)
         try:
             msgs = peer.parser.parse_buffer(data) or []
         except Exception:  # a malformed datagram must never stop the vehicle: count and drop
             self.bad += 1
-            peer.parser.buf = bytearray()
+            _reset_parser(peer.parser)
             return
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
