@@ -1,0 +1,245 @@
+"""TlogWriter/read_tlog: read by mavutil and mavlogdump.py; flush, rotation, caps, full disk."""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from rangeloc_mav.estimation.estimate import Estimate
+from rangeloc_mav.mavlink import messages as m
+from rangeloc_mav.mavlink.codec import MavCodec
+from rangeloc_mav.mavlink.tlog import (
+    LINK_AUTOPILOT,
+    LINK_RANGE,
+    LINK_SENT,
+    LINK_SERVICE,
+    TlogWriter,
+    read_tlog,
+    tlog_name,
+)
+
+T0 = 1_797_200_000.0  # a fixed wall clock for names and stamps
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = T0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def write_sample(w: TlogWriter) -> list[tuple[int, str]]:
+    """One record per link number, in order; returns (link, type) as written."""
+    ap, us = MavCodec(1, 1), MavCodec(1, 191)
+    radio = MavCodec(1, 158)
+    est = Estimate(12.0, (40.0, 30.0), (1.0, 2.0), np.eye(4))
+    w.write(ap.encode(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 6 << 16, 4, 3)), LINK_AUTOPILOT, 1_000_000)
+    ds = mavlink2.MAVLink_distance_sensor_message(1, 20, 20000, 5000, 3, 7, 0, 0)
+    w.write(radio.encode(ds), LINK_RANGE, 2_000_000)
+    w.write(us.encode(m.velocity_setpoint(None, 1, 1, 1, 1.0, 0.0, 0.0, 0.0)), LINK_SENT, 3_000_000)
+    w.write(us.encode_record(m.estimate_record(est)), LINK_SERVICE, 4_000_000)
+    w.write(us.encode_record(m.state_record("tracking")), LINK_SERVICE, 5_000_000)
+    return [
+        (0, "HEARTBEAT"),
+        (1, "DISTANCE_SENSOR"),
+        (3, "SET_POSITION_TARGET_LOCAL_NED"),
+        (2, "DEBUG_FLOAT_ARRAY"),
+        (2, "STATUSTEXT"),
+    ]
+
+
+def test_file_named_by_utc_start_time(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, clock=Clock())
+    w.close()
+    assert w.path is not None and w.path.name == "2026-12-13T22-13-20Z.tlog" == tlog_name(T0)
+
+
+def test_round_trip_read_tlog_and_mavutil(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, clock=Clock())
+    expected = write_sample(w)
+    w.close()
+    recs = list(read_tlog(w.path))
+    assert [(r.link_number, r.msg.get_type()) for r in recs] == expected
+    assert [r.time_us for r in recs] == [1_000_000, 2_000_000, 3_000_000, 4_000_000, 5_000_000]
+    assert m.decode_estimate_record(recs[3].msg).position == (40.0, 30.0)
+    assert m.decode_state_record(recs[4].msg) == "tracking"
+
+    conn = mavutil.mavlink_connection(str(w.path), dialect="ardupilotmega")
+    seen = []
+    while (msg := conn.recv_match()) is not None:
+        seen.append((msg.get_type(), round(msg._timestamp * 1e6)))
+    assert [t for t, _ in seen] == [t for _, t in expected]
+    assert [ts & 3 for _, ts in seen] == [0, 1, 3, 2, 2]  # the link bits survive in mavutil's timestamps
+
+
+def test_mavlogdump_reads_it(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0)
+    write_sample(w)
+    w.close()
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    if not tool.exists():
+        pytest.skip("mavlogdump.py is not installed next to this Python")
+    out = subprocess.run(
+        [sys.executable, str(tool), "--show-source", str(w.path)], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert len(lines) == 5
+    assert "DISTANCE_SENSOR" in lines[1] and "srcComponent=158" in lines[1]
+    assert "RL_EST" in lines[3] and "RL_STATE tracking" in lines[4]
+
+
+def test_flush_within_a_second_on_the_event_loop(tmp_path: Path) -> None:
+    """SIGKILL loses at most the last second: the timer flushes even when no more writes come."""
+
+    async def main() -> None:
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.2)
+        w.write(MavCodec(1, 1).encode(m.statustext("one")), 0)
+        assert w.path.stat().st_size == 0  # still in the buffer
+        await asyncio.sleep(0.35)
+        assert w.path.stat().st_size > 0
+        w.close()
+
+    asyncio.run(main())
+
+
+def test_flush_without_a_loop_happens_at_the_next_write(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.05)
+    frame = MavCodec(1, 1).encode(m.statustext("one"))
+    w.write(frame, 0)
+    time.sleep(0.06)
+    w.write(frame, 0)
+    assert w.path.stat().st_size == 2 * (8 + len(frame))
+    w.close()
+
+
+def test_killed_writer_process_leaves_a_readable_tlog(tmp_path: Path) -> None:
+    code = f"""
+import asyncio, sys
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from rangeloc_mav.mavlink.codec import MavCodec
+from rangeloc_mav.mavlink import messages as m
+from rangeloc_mav.mavlink.tlog import TlogWriter
+async def main():
+    w = TlogWriter({str(tmp_path)!r}, 1 << 20, 1 << 22, 0)
+    c = MavCodec(1, 191)
+    for i in range(30):
+        w.write(c.encode(m.statustext(f"n {{i}}")), 3)
+        await asyncio.sleep(0.01)
+    print("written", flush=True)
+    await asyncio.sleep(30)
+asyncio.run(main())
+"""
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "written"
+        time.sleep(1.2)  # more than the flush interval after the last write
+    finally:
+        p.kill()
+        p.wait(timeout=10)
+    (path,) = tmp_path.glob("*.tlog")
+    assert [r.msg.text for r in read_tlog(path)] == [f"n {i}" for i in range(30)]
+
+
+def test_rotation_and_total_cap(tmp_path: Path) -> None:
+    clock = Clock()
+    frame = MavCodec(1, 1).encode(m.statustext("x" * 50))  # 62 bytes + 8 = 70 per record
+    (tmp_path / "notes.txt").write_text("not ours: never deleted")
+    w = TlogWriter(tmp_path, max_file_bytes=700, max_total_bytes=2100, min_free_bytes=0, clock=clock)
+    for i in range(100):
+        clock.t = T0 + i  # new names per second
+        assert w.write(frame, 0)
+    w.rotate()  # SIGHUP
+    w.close()
+    files = w.tlog_files()
+    sizes = [p.stat().st_size for p in files]
+    assert all(s <= 700 for s in sizes)
+    assert sum(sizes) <= 2100
+    assert files[-1] == w.path and sizes[-1] == 0  # the file opened by rotate()
+    assert (tmp_path / "notes.txt").exists()
+    # The kept files are the newest: they hold the last records written.
+    texts = [r.msg.text for p in files for r in read_tlog(p)]
+    assert len(texts) == sum(sizes) // 70 and w.records == 100
+
+
+def test_same_second_names_do_not_collide(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, clock=Clock())
+    w.rotate()
+    w.rotate()
+    w.close()
+    assert [p.name for p in w.tlog_files()] == [
+        "2026-12-13T22-13-20Z.tlog",
+        "2026-12-13T22-13-20Z-1.tlog",
+        "2026-12-13T22-13-20Z-2.tlog",
+    ]
+
+
+def test_below_min_free_space_stops_with_one_error_line(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    free = shutil.disk_usage(tmp_path).free
+    with caplog.at_level(logging.ERROR, logger="rangeloc_mav.tlog"):
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, min_free_bytes=free * 2)
+        frame = MavCodec(1, 1).encode(m.statustext("x"))
+        results = [w.write(frame, 0) for _ in range(100)]
+        w.flush()
+        w.close()
+    assert results == [False] * 100 and w.dropped == 100 and w.stopped
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "min_free_bytes" in errors[0].getMessage()
+    assert list(tmp_path.glob("*.tlog")) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_enospc_from_the_disk_is_caught(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    class FullDisk(TlogWriter):
+        def _open_file(self, path: Path) -> BinaryIO:
+            path.touch()
+            return open("/dev/full", "wb", buffering=256)  # every real write fails with ENOSPC
+
+    with caplog.at_level(logging.ERROR, logger="rangeloc_mav.tlog"):
+        w = FullDisk(tmp_path, 1 << 20, 1 << 22, 0)
+        frame = MavCodec(1, 1).encode(m.statustext("x" * 50))
+        results = [w.write(frame, 0) for _ in range(50)]
+        w.flush()
+        w.close()
+    assert results[0] is True and results[-1] is False and w.stopped
+    assert "No space left" in (w.error or "") or str(errno.ENOSPC) in (w.error or "")
+    assert len([r for r in caplog.records if r.levelno >= logging.ERROR]) == 1
+
+
+def test_rotate_retries_after_a_stop(tmp_path: Path) -> None:
+    free = shutil.disk_usage(tmp_path).free
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, min_free_bytes=free * 2)
+    assert w.stopped
+    w.min_free_bytes = 0  # space was freed
+    w.rotate()
+    assert not w.stopped and w.write(MavCodec(1, 1).encode(m.statustext("back")), 0)
+    w.close()
+
+
+def test_read_tlog_stops_at_a_cut_off_tail_and_skips_damage(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0)
+    c = MavCodec(1, 1)
+    frames = [c.encode(m.statustext(f"r{i}")) for i in range(3)]
+    for f in frames:
+        w.write(f, 0)
+    w.close()
+    data = bytearray(w.path.read_bytes())
+    data[8 + 12] ^= 0xFF  # damage the first record's payload: its CRC fails
+    w.path.write_bytes(bytes(data[:-4]))  # and cut the last record short (killed mid-write)
+    assert [r.msg.text for r in read_tlog(w.path)] == ["r1"]
