@@ -6,6 +6,8 @@ Per step k (t_k = k * dt, k = 0 .. steps, so the last sample is at t = duration)
      heading = course) and returns the next command (None until an estimate exists);
   3. the command's heading/speed becomes a rangeloc_sim Command and moves the world one dt;
      with no command the previous heading is kept.
+The scenario's sensor and target faults (range_dropout, outlier_burst, target_manoeuvre) are
+applied; link_drop and pilot_mode need a link and an autopilot and are left to the SITL stub.
 
 Monte Carlo: run i uses World(scenario, seed_i) with seed_i drawn from SeedSequence([seed, i]), so
 every strategy sees the same target, noise sequence and prior draw for the same (seed, i)
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from rangeloc_sim.scenario import Scenario
+from rangeloc_sim.scenario import FaultSpec, Scenario
 from rangeloc_sim.world import Command, World
 
 from rangeloc_mav.config import ConfigError, EstimatorConfig, GuidanceConfig, from_mapping
@@ -223,8 +225,12 @@ def run_closed_loop(
     initial_heading = obs.course
     flying = initial_heading
     speed = gcfg.speed
+    faults = [f for f in scenario.faults if f.kind in _OFFLINE_FAULTS]
+    manoeuvres_done: set[int] = set()
     for k in range(n):
         t = k * dt  # not world.t: summing dt drifts, and the tracker's dt comes from these stamps
+        if faults:
+            _apply_faults(world, faults, t, manoeuvres_done)
         target[k] = (tgt.north, tgt.east, tgt.vn, tgt.ve)
         observer[k] = (obs.north, obs.east)
         observer_vel[k] = (obs.vn, obs.ve)
@@ -260,6 +266,23 @@ def run_closed_loop(
         reinitialisations=loc.tracker.reinitialisations, rejected=loc.tracker.rejected,
         problems=problems,
     )
+
+
+# Faults that mean something without a link: the sensor's and the target's. link_drop and
+# pilot_mode act on the MAVLink link and the autopilot, which only the SITL stub has.
+_OFFLINE_FAULTS = ("range_dropout", "outlier_burst", "target_manoeuvre")
+
+
+def _apply_faults(world: World, faults: Sequence[FaultSpec], t: float, done: set[int]) -> None:
+    eps = 1e-9  # t = k * dt: a fault at 40.0 s starts at the sample stamped 40.0
+    active = [f for f in faults if f.duration > 0 and f.time - eps <= t < f.time + f.duration - eps]
+    world.sensor.forced_dropout = any(f.kind == "range_dropout" for f in active)
+    sizes = [f.size for f in active if f.kind == "outlier_burst"]
+    world.sensor.forced_outlier_size = sizes[0] if sizes else None
+    for i, f in enumerate(faults):
+        if f.kind == "target_manoeuvre" and i not in done and t >= f.time - eps:
+            world.target.manoeuvre(f.heading, f.speed)
+            done.add(i)
 
 
 def _with_drawn_prior(cfg: EstimatorConfig, world: World) -> EstimatorConfig:
