@@ -1,0 +1,426 @@
+"""The guidance service: asyncio shell around the pure supervisor, localiser and streamer.
+
+Data flow (ARCHITECTURE.md): datagram -> MavlinkLink (codec, tlog) -> MessageFilter ->
+  LOCAL_POSITION_NED -> PoseHistory, supervisor, streamer altitude
+  HEARTBEAT (the autopilot's only) -> supervisor (mode, armed, link health)
+  DISTANCE_SENSOR (the configured source) -> Localiser.step(range, pose at the range's time)
+      -> standoff limit -> streamer command; estimate and decision records -> tlog
+The supervisor's stream decision drives the streamer; its actions become log lines,
+STATUSTEXT, and (auto_engage only) mode/arm/takeoff commands.
+
+Time: the estimator sees the sender's clock only. Link supervision, data age and the setpoint
+rate use the service clock: monotonic seconds times `time_scale` (1 on a real vehicle; the SITL
+stub's speed-up K in simulation, so that every timer runs at the vehicle's rate).
+
+Nothing a peer sends can crash the service: every handler is guarded, counted and logged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import time
+from collections import Counter
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from rangeloc_mav.config import AppConfig
+from rangeloc_mav.localiser import Localiser, OwnState
+from rangeloc_mav.mavlink import messages as mm
+from rangeloc_mav.mavlink.codec import MavCodec
+from rangeloc_mav.mavlink.codec import SigningConfig as CodecSigning
+from rangeloc_mav.mavlink.link import MavlinkLink
+from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter
+from rangeloc_mav.pose_history import PoseHistory
+from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer
+from rangeloc_mav.service.supervisor import (
+    STATE_CODES,
+    ArmCommand,
+    EngageCommand,
+    State,
+    StateChange,
+    Supervisor,
+    TakeoffCommand,
+    limit_standoff,
+)
+from rangeloc_mav.service.systemd import HealthPolicy, SystemdNotifier, WatchdogGate, run_watchdog
+
+log = logging.getLogger("rangeloc_mav.service")
+
+# What the service asks for on its own link (Hz of vehicle time). ArduPilot sends nothing unasked;
+# PX4's defaults are overridden for this link only. HEARTBEAT faster than 1 Hz lets a mode change
+# be seen within 0.5 s where the autopilot honours it.
+MESSAGE_RATES: dict[int, float] = {
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20.0,
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 4.0,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR: 10.0,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+}
+HEARTBEAT_PERIOD_S = 1.0  # our own HEARTBEAT (vehicle clock)
+REQUEST_RETRY_S = 5.0  # re-request rates while no position arrives
+TICK_PERIOD_S = 0.05  # supervisor timeouts are checked this often (vehicle clock)
+STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
+FAMILY_CODES = {"tangent": 0, "orthogonal": 1, "arc_end": 2, "previous": 3}
+# Range rejections that are not about our sensor (another stream on the same component).
+_NOT_OUR_RANGE = frozenset({"other sensor", "wrong system", "wrong component"})
+
+
+class Service:
+    """One run of the service. `await run()`; `request_stop()` ends it (signals call it)."""
+
+    def __init__(
+        self, config: AppConfig, *, notifier: SystemdNotifier | None = None, install_signals: bool = True
+    ) -> None:
+        self.config = config
+        self.notifier = notifier or SystemdNotifier()
+        self.install_signals = install_signals
+        self._t0 = time.monotonic()
+        g = config.guidance
+        self.localiser = Localiser(config.estimator, g.core())
+        self.poses = PoseHistory()
+        self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude, now=0.0)
+        self.filter = mm.MessageFilter(
+            autopilot_system=config.autopilot.system_id,
+            autopilot_component=config.autopilot.component_id,
+            range_source=mm.RangeSource(config.range_system_id, config.range_source.component_id,
+                                        config.range_source.sensor_id),
+            own_system=config.own_system_id,
+            own_component=config.identity.component_id,
+        )
+        self.streamer = SetpointStreamer(
+            self._send_setpoint, g.setpoint_rate,
+            AltitudeHold(g.altitude, g.altitude_gain, g.max_vertical_speed), time_scale=config.time_scale,
+        )
+        self.gate = WatchdogGate(HealthPolicy(link_stale_s=max(15.0, 3 * config.safety.link_timeout)))
+        self.tlog: TlogWriter | None = None
+        self.link: MavlinkLink | None = None
+        self.range_link: MavlinkLink | None = None
+        self.flavour: str | None = None if config.autopilot.flavour == "auto" else config.autopilot.flavour
+        self.yaw: float | None = None
+        self.ranges_accepted = 0
+        self.ranges_rejected: Counter[str] = Counter()
+        self.handler_errors = 0
+        self.commands_sent: Counter[str] = Counter()
+        self.max_abs_turn_rate = 0.0
+        self._last_cmd: tuple[float, float] | None = None  # (time_s, heading) of the last command
+        self._last_position_rx: float | None = None
+        self._rates_requested_at: float | None = None
+        self._stop = asyncio.Event()
+        self._stop_reason = "stopped"
+        self._tasks: list[asyncio.Task[None]] = []
+
+    # --- clock --------------------------------------------------------------------------------
+
+    def now(self) -> float:
+        """The service clock: s since start, at the vehicle's rate."""
+        return (time.monotonic() - self._t0) * self.config.time_scale
+
+    def _wall(self, vehicle_s: float) -> float:
+        return vehicle_s / self.config.time_scale
+
+    # --- lifecycle ----------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        """Open the links, serve until request_stop(), shut down cleanly. Returns the exit code."""
+        cfg = self.config
+        loop = asyncio.get_running_loop()
+        if self.install_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self.request_stop, sig.name)
+            loop.add_signal_handler(signal.SIGHUP, self.rotate_tlog)
+        if cfg.logging.tlog_dir is not None:
+            lg = cfg.logging
+            self.tlog = TlogWriter(lg.tlog_dir, lg.tlog_max_file_bytes, lg.tlog_max_total_bytes,
+                                   lg.tlog_min_free_bytes)
+            log.info("tlog %s", self.tlog.path)
+        signing = cfg.signing.key_file
+        own = (cfg.own_system_id, cfg.identity.component_id)
+        self.link = MavlinkLink(
+            _with_baud(cfg.link.url, cfg.link.baud),
+            MavCodec(*own, CodecSigning(signing, link_id=0) if signing else None),
+            self._on_message, self.tlog, LINK_AUTOPILOT, expect_system=cfg.autopilot.system_id,
+        )
+        if cfg.range_link.url is not None:
+            self.range_link = MavlinkLink(
+                _with_baud(cfg.range_link.url, cfg.range_link.baud),
+                MavCodec(*own, CodecSigning(signing, link_id=1) if signing else None),
+                self._on_message, self.tlog, LINK_RANGE, expect_system=None, name="range",
+            )
+        try:
+            await self.link.open()
+            if self.range_link is not None:
+                await self.range_link.open()
+            self.notifier.ready(f"state {self.supervisor.state}")
+            log.info("ready: %s, own ids %d/%d, waiting for autopilot system %d (%s)", cfg.link.url,
+                     *own, cfg.autopilot.system_id, cfg.autopilot.flavour)
+            self._record_state(self.supervisor.state, self.supervisor.reason)
+            self._tasks = [
+                asyncio.create_task(self._periodic(HEARTBEAT_PERIOD_S, self._send_heartbeat)),
+                asyncio.create_task(self._periodic(TICK_PERIOD_S, self._tick)),
+                asyncio.create_task(self._periodic(STATS_PERIOD_S, self._log_stats)),
+                asyncio.create_task(run_watchdog(self.notifier, self.gate, status=self._status_line)),
+            ]
+            await self._stop.wait()
+        finally:
+            await self._shutdown()
+        return 0
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Stop commanding now (never disarm: the vehicle keeps its own hold/failsafe), then exit."""
+        if self._stop.is_set():
+            return
+        self._stop_reason = reason
+        log.info("%s: stopping", reason)
+        self._apply(self.supervisor.shutdown(self.now(), reason))
+        self.notifier.stopping(f"stopping ({reason})")
+        self._stop.set()
+
+    def rotate_tlog(self) -> None:
+        if self.tlog is not None:
+            self.tlog.rotate()
+            log.info("tlog rotated: %s", self.tlog.path)
+
+    async def _shutdown(self) -> None:
+        if not self._stop.is_set():  # an exception got us here
+            self._apply(self.supervisor.shutdown(self.now(), "error"))
+        self.streamer.stop()
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        log.info("summary: %s", self.summary())
+        for link in (self.link, self.range_link):
+            if link is not None:
+                link.close()
+        if self.tlog is not None:
+            self.tlog.close()
+        self.notifier.close()
+
+    async def _periodic(self, period_vehicle_s: float, fn: Any) -> None:
+        period = self._wall(period_vehicle_s)
+        loop = asyncio.get_running_loop()
+        due = loop.time()
+        while True:
+            try:
+                fn()
+            except Exception:
+                self.handler_errors += 1
+                log.exception("periodic %s failed", getattr(fn, "__name__", fn))
+            due += period
+            now = loop.time()
+            if due < now:
+                due = now + period
+            await asyncio.sleep(due - now)
+
+    # --- counters -----------------------------------------------------------------------------
+
+    def summary(self) -> dict[str, Any]:
+        """Counters for logs, the demo and tests."""
+        links = {lk.name: lk.stats.as_dict() for lk in (self.link, self.range_link) if lk is not None}
+        return {
+            "state": str(self.supervisor.state),
+            "reason": self.supervisor.reason,
+            "ranges_accepted": self.ranges_accepted,
+            "ranges_rejected": sum(self.ranges_rejected.values()),
+            "ranges_rejected_by_reason": dict(self.ranges_rejected),
+            "setpoints_sent": self.streamer.sent,
+            "setpoints_nonfinite": self.streamer.nonfinite,
+            "setpoint_send_failed": self.streamer.send_failed,
+            "max_abs_turn_rate_rad_s": self.max_abs_turn_rate,
+            "commands_sent": dict(self.commands_sent),
+            "messages_rejected": dict(self.filter.rejections),
+            "handler_errors": self.handler_errors,
+            "dropped_frames": sum(s["send_dropped"] + sum(s["bad"].values()) for s in links.values()),
+            "links": links,
+            "tlog": str(self.tlog.path) if self.tlog is not None and self.tlog.path else None,
+            "tlog_dropped": self.tlog.dropped if self.tlog is not None else 0,
+            "state_changes": len(self.supervisor.changes),
+        }
+
+    def _log_stats(self) -> None:
+        s = self.summary()
+        log.info("%s (%s); ranges %d accepted, %d rejected %s; %d setpoints; dropped frames %d",
+                 s["state"], s["reason"], s["ranges_accepted"], s["ranges_rejected"],
+                 s["ranges_rejected_by_reason"], s["setpoints_sent"], s["dropped_frames"])
+
+    # --- receive ------------------------------------------------------------------------------
+
+    def _on_message(self, msg: Any, link: MavlinkLink) -> None:
+        try:
+            self._handle(msg)
+        except Exception:  # input we did not write must never take the service down
+            self.handler_errors += 1
+            if self.handler_errors == 1 or self.handler_errors % 1000 == 0:
+                log.exception("handler failed on %s (%d so far)", msg.get_type(), self.handler_errors)
+
+    def _handle(self, msg: Any) -> None:
+        ev = self.filter.classify(msg)
+        now = self.now()
+        if isinstance(ev, mm.RangeEvent):
+            self._on_range(ev.measurement, now)
+        elif isinstance(ev, mm.PositionEvent):
+            s = ev.sample
+            self.poses.add(s)
+            self._last_position_rx = now
+            self.streamer.update_own(down=s.down)
+            self._apply(self.supervisor.position(now, s.north, s.east, -s.down))
+        elif isinstance(ev, mm.StatusEvent):
+            self._on_status(ev.status, now)
+        elif isinstance(ev, mm.CommandAckEvent):
+            log.info("COMMAND_ACK %d result %d", ev.command, ev.result)
+        elif isinstance(ev, mm.StatusTextEvent):
+            log.info("vehicle: %s", ev.text)
+        elif isinstance(ev, mm.Ignored):
+            if ev.msg_type == "ATTITUDE" and math.isfinite(msg.yaw):
+                self.yaw = float(msg.yaw)
+                self.streamer.update_own(yaw=self.yaw)
+            elif ev.msg_type == "HOME_POSITION":
+                self._apply(self.supervisor.home(now, float(msg.x), float(msg.y)))
+        elif isinstance(ev, mm.Rejected) and ev.msg_type == "DISTANCE_SENSOR" and (
+            msg.get_srcSystem(), msg.get_srcComponent()
+        ) == (self.filter.range_source.system_id, self.filter.range_source.component_id) \
+                and ev.reason not in _NOT_OUR_RANGE:
+            self.ranges_rejected[ev.reason] += 1
+
+    def _on_status(self, status: mm.VehicleStatus, now: float) -> None:
+        if self.flavour is None:
+            self.flavour = status.flavour
+            log.info("autopilot: %s, system %d", status.flavour, self.config.autopilot.system_id)
+        elif status.flavour != self.flavour:
+            self.filter.rejections["heartbeat of another flavour"] += 1
+            return
+        self.gate.heard()
+        if self._position_missing(now) and (
+            self._rates_requested_at is None or now - self._rates_requested_at >= REQUEST_RETRY_S
+        ):
+            self._request_rates(now)
+        self._apply(self.supervisor.heartbeat(
+            now, flavour=status.flavour, mode_ours=mm.is_offboard_mode(status), armed=status.armed,
+            mode_name=status.mode_name))
+
+    def _position_missing(self, now: float) -> bool:
+        return self._last_position_rx is None or now - self._last_position_rx > 2.0
+
+    def _request_rates(self, now: float) -> None:
+        self._rates_requested_at = now
+        sys_id, comp = self.config.autopilot.system_id, self.config.autopilot.component_id
+        for mid, hz in MESSAGE_RATES.items():
+            self._send(mm.message_interval_command(mid, hz, sys_id, comp))
+        log.info("requested message rates on our link: %s",
+                 ", ".join(f"{mavlink2.mavlink_map[m].msgname} {hz:g} Hz" for m, hz in MESSAGE_RATES.items()))
+
+    def _on_range(self, m: Any, now: float) -> None:
+        self._apply(self.supervisor.range_received(now))
+        pose = self.poses.at(m.time_s)
+        if pose is None:
+            self.ranges_rejected["no position at range time"] += 1
+            return
+        heading = self.yaw if self.yaw is not None else (
+            math.atan2(pose.ve, pose.vn) if math.hypot(pose.vn, pose.ve) > 0.5 else 0.0)
+        own = OwnState(m.time_s, (pose.north, pose.east), (pose.vn, pose.ve), heading)
+        result = self.localiser.step(m, own)
+        up = result.update
+        if up.accepted:
+            self.ranges_accepted += 1
+        elif up.rejection is not None:
+            self.ranges_rejected[up.rejection.reason] += 1
+        est = up.estimate
+        if est is not None:
+            self._record(mm.estimate_record(est))
+        cmd = result.command
+        if cmd is not None and est is not None:
+            velocity, limited = limit_standoff(cmd.velocity, own.position, est.position,
+                                               self.config.safety.min_standoff)
+            if self._last_cmd is not None and cmd.time_s > self._last_cmd[0]:
+                dh = math.remainder(cmd.heading - self._last_cmd[1], 2 * math.pi)
+                rate = abs(dh) / (cmd.time_s - self._last_cmd[0])
+                self.max_abs_turn_rate = max(self.max_abs_turn_rate, rate)
+            self._last_cmd = (cmd.time_s, cmd.heading)
+            self.streamer.set_command(velocity, cmd.yaw)
+            d = cmd.decision
+            self._record(mm.decision_record(
+                cmd.time_s, heading=cmd.heading, objective=d.gain, family=FAMILY_CODES.get(d.family, -1),
+                turn_limited=d.turn_limited, range_m=m.range_m, vn=velocity[0], ve=velocity[1],
+                yaw=cmd.yaw, observer_north=pose.north, observer_east=pose.east, observer_down=pose.down,
+                state_code=STATE_CODES[self.supervisor.state],
+            ))
+            if limited:
+                self.commands_sent["standoff_limited"] += 1
+        valid = est is not None and est.healthy
+        self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged))
+
+    # --- send ---------------------------------------------------------------------------------
+
+    def _send(self, msg: Any) -> bool:
+        return self.link is not None and self.link.send(msg)
+
+    def _send_setpoint(self, sp: Setpoint) -> bool:
+        ms = int(self.now() * 1000.0)
+        ap = self.config.autopilot
+        msg = mm.velocity_setpoint(None, ms, ap.system_id, ap.component_id, sp.vn, sp.ve, sp.vd, sp.yaw)
+        return self._send(msg)
+
+    def _status_line(self) -> str:
+        return f"{self.supervisor.state}: {self.supervisor.reason}"
+
+    def _send_heartbeat(self) -> None:
+        self._send(mm.heartbeat())
+
+    def _record(self, msg: Any) -> None:
+        if self.tlog is not None and self.link is not None:
+            self.tlog.write(self.link.codec.encode_record(msg), LINK_SERVICE)
+
+    def _record_state(self, state: State, reason: str) -> None:
+        self._record(mm.state_record(str(state)))
+        del reason
+
+    def _tick(self) -> None:
+        self.gate.progress()
+        self._apply(self.supervisor.tick(self.now()))
+        st = self.supervisor.state
+        self.gate.set_waiting(st == State.WAITING_FOR_VEHICLE or (st == State.FAILSAFE and
+                                                                  self.supervisor.reason == "link lost"))
+
+    def _apply(self, actions: list[Any]) -> None:
+        """Carry out the supervisor's decisions: the stream first (stopping is never delayed)."""
+        self.streamer.set_stream(self.supervisor.stream)
+        sys_id, comp = self.config.autopilot.system_id, self.config.autopilot.component_id
+        flavour = self.flavour or "px4"
+        for a in actions:
+            if isinstance(a, StateChange):
+                level = logging.WARNING if a.severity <= 4 else logging.INFO
+                log.log(level, "state %s -> %s (%s); setpoints: %s", a.old, a.new, a.reason, a.stream)
+                self._send(mm.statustext(a.text, a.severity))
+                self._record_state(a.new, a.reason)
+                self.notifier.status(f"{a.new}: {a.reason}")
+            elif isinstance(a, EngageCommand):
+                log.info("auto_engage: requesting %s", "OFFBOARD" if flavour == "px4" else "GUIDED")
+                self.commands_sent["engage"] += 1
+                self._send(mm.offboard_mode_command(flavour, sys_id, comp))  # type: ignore[arg-type]
+            elif isinstance(a, ArmCommand):
+                log.info("auto_engage: arming")
+                self.commands_sent["arm"] += 1
+                self._send(mm.arm_command(sys_id, comp))
+            elif isinstance(a, TakeoffCommand):
+                log.info("auto_engage: takeoff to %.1f m", a.altitude)
+                self.commands_sent["takeoff"] += 1
+                self._send(mm.takeoff_command(flavour, sys_id, comp, altitude_m=a.altitude))  # type: ignore[arg-type]
+
+
+def _with_baud(url: str, baud: int) -> str:
+    """A serial device without its own ,BAUD gets the configured one."""
+    if url.startswith("/") and "," not in url:
+        return f"{url},{baud}"
+    return url
+
+
+async def serve(config: AppConfig, notifier: SystemdNotifier | None = None) -> int:
+    return await Service(config, notifier=notifier).run()
+

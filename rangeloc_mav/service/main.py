@@ -1,0 +1,71 @@
+"""`rangeloc-mav run --config FILE`: the long-running service.
+
+Exit codes: 0 after SIGTERM/SIGINT (or --duration), 2 for a configuration error (one line naming
+the key; the systemd unit does not restart on 2), 1 when the link cannot be opened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from rangeloc_mav.config import AppConfig, ConfigError, load_app_config
+
+DEFAULT_CONFIG = "/etc/rangeloc-mav/config.yaml"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=f"YAML config (default {DEFAULT_CONFIG})")
+    p.add_argument("--summary-json", metavar="FILE", help="write the final counters to FILE as JSON")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S s of wall-clock time")
+
+
+def setup_logging(level: str) -> None:
+    # journald adds its own timestamps; a terminal gets them from us.
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    if "JOURNAL_STREAM" not in os.environ:
+        fmt = "%(asctime)s " + fmt
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, level), format=fmt, force=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = load_app_config(args.config)
+    except ConfigError as exc:
+        print(f"rangeloc-mav: config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    setup_logging(config.logging.level)
+    return run_config(config, summary_json=args.summary_json, duration=args.duration)
+
+
+def run_config(config: AppConfig, *, summary_json: str | None = None, duration: float | None = None) -> int:
+    from rangeloc_mav.mavlink.codec import SigningKeyError
+    from rangeloc_mav.mavlink.transport import LinkError
+    from rangeloc_mav.service.app import Service
+
+    async def main() -> int:
+        service = Service(config)
+        if duration is not None:
+            asyncio.get_running_loop().call_later(duration, service.request_stop, "duration reached")
+        try:
+            code = await service.run()
+        finally:
+            if summary_json:
+                Path(summary_json).write_text(json.dumps(service.summary(), indent=1) + "\n")
+        return code
+
+    try:
+        return asyncio.run(main())
+    except SigningKeyError as exc:
+        print(f"rangeloc-mav: signing.key_file: {exc}", file=sys.stderr)
+        return 2
+    except LinkError as exc:
+        print(f"rangeloc-mav: link: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
