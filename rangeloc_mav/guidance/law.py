@@ -27,13 +27,18 @@ TWO_PI = 2.0 * math.pi
 _TIE_TOL = 1e-12
 # A stationary point this close outside the arc (rounding) still counts as inside.
 _ARC_EPS = 1e-12
+# Heading offset (rad) used beside a stationary point where r_{k+1} ~ 0: J there is rounding
+# noise; 1e-6 keeps |r_{k+1}| ~ 1e-6 V Ts (J to ~1e-10) while losing <= ~5e-7 of the supremum.
+_DEGENERATE_STEP = 1e-6
 
-Family = Literal["tangent", "orthogonal", "arc_end", "previous"]
+Family = Literal["tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open"]
 
 
 def wrap_angle(angle: float) -> float:
     """Wrap to (-pi, pi] (ALGORITHM.md point 3: every heading difference is wrapped)."""
-    return math.pi - (math.pi - angle) % TWO_PI
+    w = math.pi - (math.pi - angle) % TWO_PI
+    # For angle just above pi, (pi - angle) % 2pi rounds up to 2pi and w would be -pi.
+    return math.pi if w == -math.pi else w
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,6 +142,15 @@ def decide_heading(
         w = math.acos(k)
         stationary.append((theta + w, "orthogonal"))
         stationary.append((theta - w, "orthogonal"))
+    if abs(rho - s) < _DEGENERATE_STEP * s:
+        # |rbar| ~ V Ts: a stationary point can put r_{k+1} at (numerically) 0, where J is rounding
+        # noise and its supremum is only approached, from either side. Add both sides instead.
+        for h, family in list(stationary):
+            nx = bx + s * math.cos(h)
+            ny = by + s * math.sin(h)
+            if nx * nx + ny * ny < (_DEGENERATE_STEP * s) ** 2:
+                stationary.append((h - _DEGENERATE_STEP, family))
+                stationary.append((h + _DEGENERATE_STEP, family))
 
     # Candidates: stationary points inside the arc, the arc's ends, and prev itself (J may be flat).
     cands: list[tuple[float, Family]] = []

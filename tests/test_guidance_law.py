@@ -1,0 +1,358 @@
+"""The law (rangeloc_mav.guidance.law) against an independent dense search, and against the paper.
+
+The oracle below shares no code with the law or with reference.py: J is computed from bearings
+(atan2, Eq. 5's sin^2(eta_{k+1} - eta_k)) rather than the law's cross product (Eq. 15), the arc is
+sampled densely, and the grid's best local maxima are polished by golden section, so the oracle's
+J is accurate to ~1e-12. A peak narrower than the grid spacing can only make the oracle report
+less than the true maximum, i.e. make the test weaker, never fail a correct law.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rangeloc_mav.guidance import HeadingDecision, decide_heading, information_gain, optimal_heading
+from rangeloc_mav.guidance.law import wrap_angle
+
+PI = math.pi
+GRID = 4097
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+# ---------------------------------------------------------------- independent oracle
+def _j_bearing(h: np.ndarray | float, rel, tstep, s: float) -> np.ndarray:
+    """J = sin^2(eta_{k+1} - eta_k), Eqs. 5-6, from bearings; 0 where r_{k+1} = 0."""
+    x, y = rel
+    nx = x - tstep[0] + s * np.cos(h)
+    ny = y - tstep[1] + s * np.sin(h)
+    j = np.sin(np.arctan2(ny, nx) - math.atan2(y, x)) ** 2
+    return np.where((nx != 0.0) | (ny != 0.0), j, 0.0)
+
+
+def _golden_max(f, a: float, b: float, iterations: int = 60) -> float:
+    c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
+    fc, fd = f(c), f(d)
+    for _ in range(iterations):
+        if fc >= fd:
+            b, d, fd = d, c, fc
+            c = b - GOLDEN * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + GOLDEN * (b - a)
+            fd = f(d)
+    return max(fc, fd)
+
+
+def dense_max_j(rel, tstep, prev: float, speed: float, dt: float, rate: float, peaks: int = 3) -> float:
+    """Best J over the feasible arc: GRID samples (ends included), top local maxima polished."""
+    s = speed * dt
+    half = rate * dt
+    circle = half >= PI
+    if not circle and half == 0.0:
+        return float(_j_bearing(prev, rel, tstep, s))
+    lo, hi = (-PI, PI) if circle else (-half, half)
+    off = np.linspace(lo, hi, GRID)
+    j = _j_bearing(prev + off, rel, tstep, s)
+    left = np.roll(j, 1)
+    right = np.roll(j, -1)
+    if not circle:  # the arc's ends have one neighbour each
+        left[0] = -1.0
+        right[-1] = -1.0
+    cand = np.flatnonzero((j >= left) & (j >= right))
+    best = float(j.max())
+    step = (hi - lo) / (GRID - 1)
+
+    def f(o: float) -> float:
+        return float(_j_bearing(prev + o, rel, tstep, s))
+
+    for i in cand[np.argsort(-j[cand])][:peaks]:
+        a, b = off[i] - step, off[i] + step
+        if not circle:
+            a, b = max(a, lo), min(b, hi)
+        best = max(best, _golden_max(f, a, b))
+    return best
+
+
+# ---------------------------------------------------------------- geometry strategies
+def _polar(r: float, a: float) -> tuple[float, float]:
+    return (r * math.cos(a), r * math.sin(a))
+
+
+ranges = st.floats(-1.0, 3.0).map(lambda e: 10.0**e)  # 0.1 m .. 1 km, log-uniform
+angles = st.floats(-PI, PI)
+speeds = st.floats(0.2, 30.0)
+dts = st.floats(0.01, 1.0)
+step_ratios = st.one_of(st.just(0.0), st.floats(0.0, 4.0))  # target step / observer step
+near_pi = st.one_of(
+    st.sampled_from([PI, -PI, math.nextafter(PI, 0.0), math.nextafter(-PI, 0.0), PI - 1e-9, -PI + 1e-9,
+                     math.nextafter(PI, 4.0), 3.0 * PI, -3.0 * PI]),
+    st.floats(PI - 1e-3, PI),
+    st.floats(-PI, -PI + 1e-3),
+)
+prev_headings = st.one_of(near_pi, st.floats(-PI, PI), st.floats(-10.0, 10.0))
+
+
+@st.composite
+def geometries(draw, rates):
+    r = draw(ranges)
+    speed, dt = draw(speeds), draw(dts)
+    step = draw(step_ratios) * speed * dt
+    return (
+        _polar(r, draw(angles)),
+        _polar(step, draw(angles)),
+        draw(prev_headings),
+        speed,
+        dt,
+        draw(rates),
+    )
+
+
+def _check_against_oracle(g) -> None:
+    rel, tstep, prev, speed, dt, rate = g
+    h = optimal_heading(rel, tstep, prev, speed, dt, rate)
+    assert type(h) is float
+    assert -PI < h <= PI
+    half = rate * dt
+    if half < PI:  # independent wrap: math.remainder gives the difference in [-pi, pi]
+        assert abs(math.remainder(h - prev, 2.0 * PI)) <= half + 1e-12
+    j_law = float(_j_bearing(h, rel, tstep, speed * dt))
+    j_ref = dense_max_j(rel, tstep, prev, speed, dt, rate)
+    assert j_ref - j_law <= 1e-9, (j_ref, j_law)
+
+
+# 10,000 geometries in all, split by turn-rate regime so each regime is covered on its own.
+@settings(max_examples=1_000, deadline=None, derandomize=True)
+@given(geometries(st.just(0.0)))
+def test_zero_turn_rate_keeps_heading(g) -> None:
+    _check_against_oracle(g)
+    assert optimal_heading(*g) == wrap_angle(g[2])
+
+
+@settings(max_examples=3_000, deadline=None, derandomize=True)
+@given(geometries(st.floats(1e-6, 0.5)))
+def test_small_turn_rate_matches_dense_search(g) -> None:
+    _check_against_oracle(g)
+
+
+@settings(max_examples=3_000, deadline=None, derandomize=True)
+@given(geometries(st.floats(0.5, 40.0)))
+def test_large_turn_rate_matches_dense_search(g) -> None:
+    _check_against_oracle(g)
+
+
+@settings(max_examples=3_000, deadline=None, derandomize=True)
+@given(geometries(st.just(math.inf)))
+def test_unlimited_turn_rate_matches_dense_search(g) -> None:
+    _check_against_oracle(g)
+
+
+def test_oracle_catches_a_wrong_heading() -> None:
+    """The oracle must be able to fail: a heading 0.3 rad off the optimum loses J it detects."""
+    g = ((30.0, -40.0), (0.4, 0.2), 0.1, 10.0, 0.1, math.inf)
+    h = optimal_heading(*g)
+    assert dense_max_j(*g) - float(_j_bearing(h + 0.3, g[0], g[1], 1.0)) > 1e-6
+
+
+# ---------------------------------------------------------------- the paper's equations
+def paper_eqs_25_26(rel, tstep, s: float) -> tuple[float, float]:
+    """Eqs. 25-26 as printed: a = y - v_ty, b = x - v_tx, sin(theta) = b/sqrt, cos(theta) = a/sqrt."""
+    a = rel[1] - tstep[1]
+    b = rel[0] - tstep[0]
+    theta = math.atan2(b / math.hypot(a, b), a / math.hypot(a, b))
+    base = math.asin(-s / math.hypot(a, b))
+    return base - theta, PI - base - theta
+
+
+far_cases = [
+    ((300.0, -400.0), (0.5, 0.3), 2.0),
+    ((-50.0, 20.0), (0.0, 0.0), 1.5),
+    ((12.0, 35.0), (-0.6, 0.1), 2.0),
+    ((-800.0, -900.0), (3.0, -4.0), 2.5),
+    ((0.0, 60.0), (0.5, 0.0), 0.5),
+]
+
+
+@pytest.mark.parametrize(("rel", "tstep", "s"), far_cases)
+def test_far_unconstrained_heading_is_eq_25_or_26(rel, tstep, s) -> None:
+    g1, g2 = paper_eqs_25_26(rel, tstep, s)
+    j1, j2 = information_gain(g1, rel, tstep, s, 1.0), information_gain(g2, rel, tstep, s, 1.0)
+    for prev in (0.0, 2.0, -3.0):
+        d = decide_heading(rel, tstep, prev, s, 1.0, math.inf)
+        if abs(j1 - j2) > 1e-12:  # a unique winner: Theorem 1
+            expected = g1 if j1 > j2 else g2
+            assert abs(wrap_angle(d.heading - expected)) < 1e-9
+        else:  # equal J (stationary target, Remark 1): one of the two, the nearer to prev (Eq. 33)
+            near = min((g1, g2), key=lambda g, p=prev: abs(wrap_angle(g - p)))
+            assert abs(wrap_angle(d.heading - near)) < 1e-9
+        assert d.family == "tangent"
+        assert not d.turn_limited
+
+
+@pytest.mark.parametrize(("rel", "tstep", "s"), far_cases)
+def test_corollary_1_next_range(rel, tstep, s) -> None:
+    """Eq. 27: |r_{k+1}| = sqrt(|rbar|^2 - (V Ts)^2) at the unconstrained optimum."""
+    h = optimal_heading(rel, tstep, 0.3, s, 1.0, math.inf)
+    bx, by = rel[0] - tstep[0], rel[1] - tstep[1]
+    r1 = math.hypot(bx + s * math.cos(h), by + s * math.sin(h))
+    assert r1 == pytest.approx(math.sqrt(bx * bx + by * by - s * s), rel=1e-12)
+
+
+def test_dropped_family_beats_eqs_25_26_near_target() -> None:
+    """Near the target the r_k . r_{k+1} = 0 family reaches J = 1; Eqs. 25-26 give 0.75 here."""
+    rel, tstep, s = (1.0, 0.0), (1.0, -1.0), 0.5  # rbar = (0, 1), |rbar| = 2 s: Eqs. 25-26 exist
+    g1, g2 = paper_eqs_25_26(rel, tstep, s)
+    j_paper = max(information_gain(g, rel, tstep, s, 1.0) for g in (g1, g2))
+    assert j_paper == pytest.approx(0.75, abs=1e-12)
+    d = decide_heading(rel, tstep, 0.0, s, 1.0, math.inf)
+    assert d.gain == pytest.approx(1.0, abs=1e-12)
+    assert d.family == "orthogonal"
+    assert dense_max_j(rel, tstep, 0.0, s, 1.0, math.inf) <= d.gain + 1e-12
+
+
+def test_arcsin_out_of_range_still_optimal() -> None:
+    """|rbar| < V Ts: Eqs. 25-26 have no real solution (ALGORITHM.md point 2); the law still answers."""
+    rel, tstep, s = (0.5, 0.2), (0.1, 0.0), 2.0
+    with pytest.raises(ValueError):
+        paper_eqs_25_26(rel, tstep, s)  # math domain error
+    d = decide_heading(rel, tstep, 1.0, s, 1.0, math.inf)
+    assert dense_max_j(rel, tstep, 1.0, s, 1.0, math.inf) - d.gain <= 1e-9
+
+
+@pytest.mark.parametrize(
+    "g",
+    [
+        # found by hypothesis: |r| = V Ts exactly, stationary target; the law returned J = 0.95
+        ((0.5403023058681398, 0.8414709848078965), (0.0, 0.0), PI, 2.0, 0.5, math.inf),
+        ((4.0, 6.0), (1.0, 2.0), 0.3, 50.0, 0.1, math.inf),  # rbar = (3, 4), |rbar| = V Ts = 5
+        ((4.0, 6.0), (1.0, 2.0), 2.0, 50.0, 0.1, 2.0),
+    ],
+)
+def test_degenerate_next_range_zero(g) -> None:
+    """|rbar| = V Ts: a stationary point puts r_{k+1} at 0, J's supremum is only approached there."""
+    d = decide_heading(*g)
+    assert dense_max_j(*g) - d.gain <= 1e-9
+    assert d.gain == pytest.approx(float(_j_bearing(d.heading, g[0], g[1], g[3] * g[4])), abs=1e-9)
+
+
+# ---------------------------------------------------------------- wrapping, ties, decision
+def _rotated(rel, tstep, a: float):
+    c, s = math.cos(a), math.sin(a)
+    return (c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]), (c * tstep[0] - s * tstep[1],
+                                                               s * tstep[0] + c * tstep[1])
+
+
+def test_turn_limit_wraps_across_pi() -> None:
+    """Optimum at -pi + 0.02, prev at pi - 0.05: 0.07 rad apart wrapped, 2 pi - 0.07 raw."""
+    rel0, tstep0, s = (300.0, -400.0), (0.5, 0.3), 2.0
+    h0 = optimal_heading(rel0, tstep0, 0.0, s, 1.0, math.inf)
+    target = -PI + 0.02
+    rel, tstep = _rotated(rel0, tstep0, target - h0)
+    prev, rate, dt = PI - 0.05, 1.0, 0.1  # half-arc 0.1 rad
+    free = optimal_heading(rel, tstep, prev, s / dt, dt, math.inf)
+    assert abs(free - target) < 1e-9
+    assert abs(free - prev) > rate * dt  # a raw difference would call the optimum infeasible
+    d = decide_heading(rel, tstep, prev, s / dt, dt, rate)
+    assert abs(d.heading - target) < 1e-9
+    assert not d.turn_limited
+
+
+def test_arc_end_just_past_pi_is_returned_as_pi() -> None:
+    """Regression: wrap_angle(pi + 1 ulp) was -pi; here the winning arc end is pi + 1 ulp."""
+    assert wrap_angle(math.nextafter(PI, 4.0)) == PI
+    assert wrap_angle(-PI) == PI
+    rel, tstep = (-16.800175304379195, 37.222846696579595), (4.2233382556455314, 1.5778800703120779)
+    d = decide_heading(rel, tstep, 3.1115926535897938, 99.74327408039022, 0.1, 0.3)
+    assert d.family == "arc_end"
+    assert d.heading == PI
+
+
+def test_ties_go_toward_previous_heading() -> None:
+    """Stationary target ahead and slightly right: the two tangent headings have equal J (Remark 1)."""
+    for beta in (0.0, 1e-3, -1e-3, 0.2):
+        rel = (-100.0 * math.cos(beta), -100.0 * math.sin(beta))  # target at bearing beta from north
+        g1, g2 = paper_eqs_25_26(rel, (0.0, 0.0), 2.0)
+        j1 = information_gain(g1, rel, (0.0, 0.0), 2.0, 1.0)
+        j2 = information_gain(g2, rel, (0.0, 0.0), 2.0, 1.0)
+        assert j1 == pytest.approx(j2, abs=1e-15)
+        h = optimal_heading(rel, (0.0, 0.0), 0.0, 2.0, 1.0, math.inf)
+        o1, o2 = abs(wrap_angle(g1)), abs(wrap_angle(g2))
+        if beta == 0.0:  # exactly symmetric about prev: either, deterministically
+            assert min(abs(wrap_angle(h - g1)), abs(wrap_angle(h - g2))) < 1e-9
+            assert h == optimal_heading(rel, (0.0, 0.0), 0.0, 2.0, 1.0, math.inf)
+        else:
+            nearer = g1 if o1 < o2 else g2
+            assert abs(wrap_angle(h - nearer)) < 1e-9
+
+
+def test_decision_fields() -> None:
+    rel, tstep = (300.0, -400.0), (0.5, 0.3)
+    free = decide_heading(rel, tstep, 0.0, 20.0, 0.1, math.inf)
+    assert isinstance(free, HeadingDecision)
+    assert free.gain == information_gain(free.heading, rel, tstep, 20.0, 0.1)
+    assert (free.family, free.turn_limited) == ("tangent", False)
+    # Prev pointing away from both tangent headings, 0.01 rad of turn: the limit binds.
+    away = wrap_angle(free.heading + PI / 2)
+    lim = decide_heading(rel, tstep, away, 20.0, 0.1, 0.1)
+    assert (lim.family, lim.turn_limited) == ("arc_end", True)
+    assert abs(abs(wrap_angle(lim.heading - away)) - 0.01) < 1e-12
+    assert lim.gain < free.gain
+    near = decide_heading((1.0, 0.0), (1.0, -1.0), 0.0, 5.0, 0.1, math.inf)
+    assert (near.family, near.turn_limited) == ("orthogonal", False)
+    zero = decide_heading(rel, tstep, 0.5, 20.0, 0.1, 0.0)
+    assert zero.heading == 0.5 and zero.family in ("arc_end", "previous") and zero.turn_limited
+
+
+# ---------------------------------------------------------------- invalid input
+GOOD = ((30.0, 40.0), (0.5, 0.3), 0.2, 20.0, 0.1, 1.0)
+BAD = [
+    (0, 0, math.nan, "rel_pos north must be finite"),
+    (0, 1, math.inf, "rel_pos east must be finite"),
+    (1, 0, -math.inf, "target_step north must be finite"),
+    (1, 1, math.nan, "target_step east must be finite"),
+    (2, None, math.nan, "prev_heading must be finite"),
+    (2, None, math.inf, "prev_heading must be finite"),
+    (3, None, math.inf, "speed must be finite"),
+    (3, None, math.nan, "speed must be finite"),
+    (4, None, math.inf, "dt must be finite"),
+    (4, None, math.nan, "dt must be finite"),
+    (0, None, (0.0, 0.0), "rel_pos is zero"),
+    (3, None, 0.0, "speed must be > 0"),
+    (3, None, -1.0, "speed must be > 0"),
+    (4, None, 0.0, "dt must be > 0"),
+    (4, None, -0.1, "dt must be > 0"),
+    (5, None, -0.1, "max_turn_rate must be >= 0"),
+    (5, None, -math.inf, "max_turn_rate must be >= 0"),
+    (5, None, math.nan, "max_turn_rate must be >= 0"),
+]
+
+
+def bad_args(arg: int, comp: int | None, value) -> list:
+    args = list(GOOD)
+    if comp is None:
+        args[arg] = value
+    else:
+        vec = list(args[arg])
+        vec[comp] = value
+        args[arg] = tuple(vec)
+    return args
+
+
+@pytest.mark.parametrize(("arg", "comp", "value", "message"), BAD)
+def test_invalid_input_raises(arg, comp, value, message) -> None:
+    args = bad_args(arg, comp, value)
+    with pytest.raises(ValueError, match=message):
+        optimal_heading(*args)
+    with pytest.raises(ValueError, match=message):
+        decide_heading(*args)
+
+
+def test_infinite_turn_rate_is_valid() -> None:
+    args = list(GOOD)
+    args[5] = math.inf
+    assert -PI < optimal_heading(*args) <= PI
