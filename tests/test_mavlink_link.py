@@ -359,3 +359,40 @@ def test_serial_missing_device_retries_without_raising(monkeypatch: pytest.Monke
         link.close()
 
     run(main())
+
+
+def test_link_throughput_through_the_event_loop(capsys: pytest.CaptureFixture[str]) -> None:
+    """Decode + dispatch inside the datagram callback, measured; must be far above 5,000 msg/s."""
+
+    async def main() -> float:
+        got = 0
+
+        def on_message(_msg: Any, _link: MavlinkLink) -> None:
+            nonlocal got
+            got += 1
+
+        link = MavlinkLink("udpin:127.0.0.1:0", MavCodec(1, 191), on_message)
+        await link.open()
+        ap = udp_socket()
+        c = MavCodec(1, 1)
+        ap.sendto(c.encode(ap_heartbeat()), link.local_address)
+        await until(lambda: got == 1)
+        lpn = mavlink2.MAVLink_local_position_ned_message(1, 1.0, 2.0, 3.0, 0.1, 0.2, 0.3)
+        att = mavlink2.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)
+        datagram = c.encode(lpn) + c.encode(att) + c.encode(lpn) + c.encode(att)
+        t0 = time.perf_counter()
+        try:
+            for _ in range(100):
+                for _ in range(25):
+                    ap.sendto(datagram, link.local_address)
+                await asyncio.sleep(0)
+            await until(lambda: got == 1 + 10_000, timeout=10)
+        finally:
+            link.close()
+            ap.close()
+        return 10_000 / (time.perf_counter() - t0)
+
+    rate = run(main(), timeout=20)
+    with capsys.disabled():
+        print(f"\nlink receive + dispatch: {rate:,.0f} msg/s")
+    assert rate > 5_000
