@@ -22,7 +22,7 @@ PSO_INERTIA = 0.7298
 PSO_COGNITIVE = 1.49618
 PSO_SOCIAL = 1.49618
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
-# J within this of the best is a tie for the grid (as in the law, Eq. 33): keep the one nearest prev.
+# J within this (relative) of the best is a grid tie (Eq. 33's rule): keep the sample nearest prev.
 _TIE_TOL = 1e-12
 # How many distinct personal bests the PSO polishes with a local climb.
 _POLISH_STARTS = 3
@@ -210,8 +210,9 @@ def brute_force_heading(
 ) -> float:
     """Dense-grid maximiser of J over the feasible arc (ends included), then a golden-section polish.
 
-    Grid ties (within 1e-12 in J) go to the sample nearest prev, as in the law (Eq. 33); the polish
-    searches between the winner's two grid neighbours and is kept only if it improves J. Returns a
+    Grid ties (within 1e-12 of the best J, relative) go to the sample nearest prev, as in the law
+    (Eq. 33); the polish searches between the winner's two grid neighbours and is kept only if it
+    improves J. Returns a
     float in (-pi, pi]. Raises the law's ValueErrors.
     """
     p = _Problem(rel_pos, target_step, prev_heading, speed, dt, max_turn_rate)
@@ -221,7 +222,10 @@ def brute_force_heading(
         return p.prev
     offsets = np.linspace(p.lo, p.hi, samples)
     j = p.gains(offsets)
-    near = np.flatnonzero(j >= j.max() - _TIE_TOL)
+    jmax = float(j.max())
+    # Relative tolerance: at long range J ~ (V Ts / r)^2 is tiny and an absolute 1e-12 would call
+    # the whole flat top a tie and drift the answer toward prev.
+    near = np.flatnonzero(j >= jmax - _TIE_TOL * max(jmax, 1e-300))
     i = int(near[np.argmin(np.abs(offsets[near]))])
     step = (p.hi - p.lo) / (samples - 1)
     o, _ = p.refine(float(offsets[i]), float(j[i]), step)
