@@ -1,0 +1,481 @@
+"""`rangeloc-mav replay FILE.tlog`: re-run the estimator on a tlog's ranges and positions.
+
+The stream the service saw is rebuilt from the received records (links 0 and 1), in file
+order: the MessageFilter picks the configured range source's DISTANCE_SENSOR (never the
+vehicle's own downward rangefinder) and the autopilot's LOCAL_POSITION_NED; each range is
+paired with the position interpolated to its own time_boot_ms by a PoseHistory holding what
+had arrived by then, as the service does. A TargetTracker runs over that stream.
+
+The result is compared with the service's own logged estimates (RL_EST records, link 2) when
+the tlog has them, and with a truth CSV (fixture format: t, vn, ve, tn, te, mode; t = seconds
+since the first ranging DISTANCE_SENSOR) when one is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import csv
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rangeloc_mav.config import AppConfig, ConfigError, EstimatorConfig, from_mapping, load_yaml
+from rangeloc_mav.estimation.estimate import Estimate
+from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.estimation.tracker import TargetTracker
+from rangeloc_mav.mavlink.messages import (
+    MessageFilter,
+    PositionEvent,
+    RangeEvent,
+    RangeSource,
+    Rejected,
+    decode_decision_record,
+    decode_estimate_record,
+)
+from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SENT, LINK_SERVICE, read_tlog
+from rangeloc_mav.pose_history import PoseHistory
+
+EXIT_USER = 2
+NO_POSITION = "no observer position at the range's time"
+# Truth errors are summarised over the last this-many seconds of the replay.
+TAIL_S = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class ReplayStep:
+    """One range of the rebuilt stream and the replayed estimate after it."""
+
+    time_s: float  # the range's time_boot_ms, s
+    range_m: float
+    observer: tuple[float, float] | None  # interpolated (north, east), None: no position then
+    accepted: bool
+    estimate: Estimate | None  # the replayed tracker's estimate after this range
+    prior: Estimate | None  # its estimate predicted to time_s before this range (residuals)
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """A SET_POSITION_TARGET_LOCAL_NED the service sent (link 3)."""
+
+    time_s: float  # its time_boot_ms, s
+    yaw: float  # rad
+    vn: float
+    ve: float
+
+
+@dataclass(frozen=True, slots=True)
+class TruthSample:
+    t: float  # s since the first ranging DISTANCE_SENSOR
+    vehicle: tuple[float, float]
+    target: tuple[float, float]
+    mode: int
+
+
+@dataclass
+class TruthComparison:
+    """Replayed estimate vs truth at each replayed range."""
+
+    times_s: list[float]  # s since the first ranging DISTANCE_SENSOR
+    errors_m: list[float]
+    observer_mismatch_max_m: float  # |interpolated observer - truth vehicle|: checks the time alignment
+
+    @property
+    def final_error_m(self) -> float:
+        return self.errors_m[-1] if self.errors_m else math.nan
+
+    def tail(self, seconds: float = TAIL_S) -> list[float]:
+        if not self.times_s:
+            return []
+        start = self.times_s[-1] - seconds
+        return [e for t, e in zip(self.times_s, self.errors_m, strict=True) if t >= start]
+
+    @property
+    def tail_max_error_m(self) -> float:
+        tail = self.tail()
+        return max(tail) if tail else math.nan
+
+    @property
+    def tail_mean_error_m(self) -> float:
+        tail = self.tail()
+        return sum(tail) / len(tail) if tail else math.nan
+
+    def settled_below(self, bound_m: float) -> float | None:
+        """The time after which the error stays below bound_m (None: it never settles)."""
+        t = None
+        for ti, e in zip(self.times_s, self.errors_m, strict=True):
+            if not e < bound_m:
+                t = None
+            elif t is None:
+                t = ti
+        return t
+
+    def at(self, t: float) -> float | None:
+        """The error at the last replayed range at or before t."""
+        i = bisect.bisect_right(self.times_s, t) - 1
+        return self.errors_m[i] if i >= 0 else None
+
+
+@dataclass
+class ReplayReport:
+    path: str
+    range_source: str
+    range_records: int = 0  # DISTANCE_SENSOR records from the range source
+    ranges_valid: int = 0  # of those, readings the message filter took as measurements
+    ranges_replayed: int = 0  # passed to the tracker (an observer position was known)
+    ranges_accepted: int = 0  # used by the tracker
+    rejections: dict[str, int] = field(default_factory=dict)  # filter, position and tracker reasons
+    other_distance_sensors: int = 0  # DISTANCE_SENSOR from anything else (e.g. PX4's downward one)
+    positions: int = 0  # LOCAL_POSITION_NED accepted by the filter
+    reinitialisations: int = 0
+    first_range_time_s: float | None = None  # time_boot_ms of the first ranging DISTANCE_SENSOR
+    final_estimate: Estimate | None = None
+    logged_estimates: int = 0  # RL_EST records
+    logged_decisions: int = 0  # RL_CMD records
+    compared_estimates: int = 0  # RL_EST records with a replayed estimate at or before their time
+    max_diff_m: float | None = None  # max |replayed - logged| position, m
+    final_diff_m: float | None = None  # at the last logged estimate, m
+    truth: TruthComparison | None = None
+    steps: list[ReplayStep] = field(default_factory=list, repr=False)
+    logged: list[Estimate] = field(default_factory=list, repr=False)
+    decisions: list[Any] = field(default_factory=list, repr=False)  # DecisionRecord
+    positions_track: list[tuple[float, float, float]] = field(default_factory=list, repr=False)
+    setpoints: list[Setpoint] = field(default_factory=list, repr=False)
+
+    def to_json(self) -> dict[str, Any]:
+        est = self.final_estimate
+        out: dict[str, Any] = {
+            "tlog": self.path,
+            "range_source": self.range_source,
+            "range_records": self.range_records,
+            "ranges_valid": self.ranges_valid,
+            "ranges_replayed": self.ranges_replayed,
+            "ranges_accepted": self.ranges_accepted,
+            "rejections": dict(self.rejections),
+            "other_distance_sensors": self.other_distance_sensors,
+            "positions": self.positions,
+            "reinitialisations": self.reinitialisations,
+            "final_estimate": None if est is None else {
+                "time_s": est.time_s, "north": est.position[0], "east": est.position[1],
+                "vn": est.velocity[0], "ve": est.velocity[1], "sigma_m": est.position_sigma_m},
+            "logged_estimates": self.logged_estimates,
+            "logged_decisions": self.logged_decisions,
+            "compared_estimates": self.compared_estimates,
+            "max_diff_m": self.max_diff_m,
+            "final_diff_m": self.final_diff_m,
+            "truth": None,
+        }
+        if self.truth is not None:
+            tr = self.truth
+            out["truth"] = {
+                "samples": len(tr.errors_m),
+                "final_error_m": _finite_or_none(tr.final_error_m),
+                "tail_s": TAIL_S,
+                "tail_mean_error_m": _finite_or_none(tr.tail_mean_error_m),
+                "tail_max_error_m": _finite_or_none(tr.tail_max_error_m),
+                "settled_below_5m_at_s": tr.settled_below(5.0),
+                "observer_mismatch_max_m": _finite_or_none(tr.observer_mismatch_max_m),
+            }
+        return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+# --- truth ------------------------------------------------------------------------------------
+
+
+def load_truth(path: str | os.PathLike[str]) -> list[TruthSample]:
+    """The fixtures' truth CSV; ValueError names the file and the line."""
+    rows: list[TruthSample] = []
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = {"t", "tn", "te"} - set(reader.fieldnames or ())
+        if missing:
+            raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
+        for line, row in enumerate(reader, start=2):
+            try:
+                rows.append(TruthSample(
+                    float(row["t"]),
+                    (float(row.get("vn") or "nan"), float(row.get("ve") or "nan")),
+                    (float(row["tn"]), float(row["te"])),
+                    int(float(row.get("mode") or -1)),
+                ))
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}:{line}: not a number in {row}") from None
+    rows.sort(key=lambda r: r.t)
+    return rows
+
+
+def _interp(rows: list[TruthSample], times: list[float], t: float, attr: str) -> tuple[float, float] | None:
+    """Linear interpolation of rows' attr at t; None outside the rows."""
+    if not rows or t < times[0] or t > times[-1]:
+        return None
+    i = bisect.bisect_right(times, t)
+    if i >= len(rows):
+        return getattr(rows[-1], attr)
+    a, b = rows[i - 1], rows[i]
+    pa, pb = getattr(a, attr), getattr(b, attr)
+    w = 0.0 if b.t == a.t else (t - a.t) / (b.t - a.t)
+    return (pa[0] + w * (pb[0] - pa[0]), pa[1] + w * (pb[1] - pa[1]))
+
+
+def compare_truth(
+    steps: list[ReplayStep], first_range_time_s: float, rows: list[TruthSample]
+) -> TruthComparison:
+    times = [r.t for r in rows]
+    ts: list[float] = []
+    errs: list[float] = []
+    mismatch = 0.0
+    for s in steps:
+        if s.estimate is None:
+            continue
+        t = s.time_s - first_range_time_s
+        target = _interp(rows, times, t, "target")
+        if target is None:
+            continue
+        ts.append(t)
+        errs.append(math.dist(s.estimate.position, target))
+        vehicle = _interp(rows, times, t, "vehicle")
+        if vehicle is not None and s.observer is not None and all(map(math.isfinite, vehicle)):
+            mismatch = max(mismatch, math.dist(vehicle, s.observer))
+    return TruthComparison(ts, errs, mismatch)
+
+
+# --- the replay -------------------------------------------------------------------------------
+
+
+def _predict(est: Estimate, t: float) -> tuple[float, float]:
+    """The estimate's position moved on with its velocity to t (the CV model's mean)."""
+    dt = t - est.time_s
+    return (est.position[0] + est.velocity[0] * dt, est.position[1] + est.velocity[1] * dt)
+
+
+def compare_logged(steps: list[ReplayStep], logged: list[Estimate]) -> tuple[int, float | None, float | None]:
+    """(compared, max diff, final diff): each logged estimate vs the replayed estimate of the last
+    range at or before its time, predicted to that time (the service may log between ranges)."""
+    with_est = [s for s in steps if s.estimate is not None]
+    times = [s.time_s for s in with_est]
+    diffs: list[float] = []
+    for est in logged:
+        i = bisect.bisect_right(times, est.time_s + 1e-6) - 1  # RL_EST time is exact to 1 us
+        if i < 0:
+            continue
+        rep = with_est[i].estimate
+        assert rep is not None
+        diffs.append(math.dist(_predict(rep, est.time_s), est.position))
+    if not diffs:
+        return 0, None, None
+    return len(diffs), max(diffs), diffs[-1]
+
+
+def replay_tlog(
+    path: str | os.PathLike[str],
+    estimator_config: EstimatorConfig | None = None,
+    *,
+    app_config: AppConfig | None = None,
+    truth: str | os.PathLike[str] | list[TruthSample] | None = None,
+    use_covariance: bool | None = None,
+) -> ReplayReport:
+    """Rebuild the accepted ranges and observer positions of a tlog and re-run the estimator.
+
+    app_config (the service's config) gives the range source and autopilot ids and, unless
+    estimator_config is given, the estimator; by default both are the service's defaults.
+    use_covariance: take each DISTANCE_SENSOR's covariance as its noise; None: the config's
+    range_source.use_covariance when it has one, else False (the fixture radio's covariance
+    field is not its noise: 100 or 1 cm^2 for a 1 m sigma).
+    """
+    app = app_config if app_config is not None else AppConfig()
+    cfg = estimator_config if estimator_config is not None else app.estimator
+    source = RangeSource(app.range_system_id, app.range_source.component_id, app.range_source.sensor_id)
+    filt = MessageFilter(
+        autopilot_system=app.autopilot.system_id,
+        autopilot_component=app.autopilot.component_id,
+        range_source=source,
+        own_system=app.own_system_id,
+        own_component=app.identity.component_id,
+        use_covariance=_use_covariance(app) if use_covariance is None else use_covariance,
+    )
+    tracker = TargetTracker(cfg)
+    # Large enough never to drop a sample the service would still have held.
+    history = PoseHistory(max_samples=4096)
+    report = ReplayReport(path=str(path), range_source=source.label)
+    rejections: dict[str, int] = {}
+
+    def reject(reason: str) -> None:
+        rejections[reason] = rejections.get(reason, 0) + 1
+
+    for rec in read_tlog(path):
+        msg = rec.msg
+        mtype = msg.get_type()
+        if rec.link_number == LINK_SERVICE:
+            est = decode_estimate_record(msg)
+            if est is not None:
+                report.logged.append(est)
+                continue
+            dec = decode_decision_record(msg)
+            if dec is not None:
+                report.decisions.append(dec)
+            continue
+        if rec.link_number == LINK_SENT:
+            if mtype == "SET_POSITION_TARGET_LOCAL_NED":
+                report.setpoints.append(Setpoint(msg.time_boot_ms / 1000.0, float(msg.yaw),
+                                                 float(msg.vx), float(msg.vy)))
+            continue
+        if rec.link_number not in (LINK_AUTOPILOT, LINK_RANGE):
+            continue
+        is_source_range = mtype == "DISTANCE_SENSOR" and (
+            msg.get_srcSystem(), msg.get_srcComponent(), msg.id) == (
+            source.system_id, source.component_id, source.sensor_id)
+        if mtype == "DISTANCE_SENSOR":
+            if is_source_range:
+                report.range_records += 1
+                if report.first_range_time_s is None:
+                    report.first_range_time_s = msg.time_boot_ms / 1000.0
+            else:
+                report.other_distance_sensors += 1
+        ev = filt.classify(msg)
+        if isinstance(ev, PositionEvent):
+            if ev.reset:
+                history.clear()
+            history.add(ev.sample)
+            report.positions += 1
+            report.positions_track.append((ev.sample.time_s, ev.sample.north, ev.sample.east))
+        elif isinstance(ev, RangeEvent):
+            report.ranges_valid += 1
+            report.steps.append(_step(tracker, history, ev.measurement, reject))
+        elif isinstance(ev, Rejected) and is_source_range:
+            reject(ev.reason)
+
+    for reason, n in tracker.rejections_by_reason.items():
+        rejections[reason] = rejections.get(reason, 0) + n
+    report.rejections = rejections
+    report.ranges_replayed = sum(1 for s in report.steps if s.observer is not None)
+    report.ranges_accepted = tracker.accepted
+    report.reinitialisations = tracker.reinitialisations
+    report.final_estimate = tracker.estimate()
+    report.logged_estimates = len(report.logged)
+    report.logged_decisions = len(report.decisions)
+    compared, report.max_diff_m, report.final_diff_m = compare_logged(report.steps, report.logged)
+    report.compared_estimates = compared
+    if truth is not None and report.first_range_time_s is not None:
+        rows = truth if isinstance(truth, list) else load_truth(truth)
+        report.truth = compare_truth(report.steps, report.first_range_time_s, rows)
+    return report
+
+
+def _use_covariance(app: AppConfig) -> bool:
+    return bool(getattr(app.range_source, "use_covariance", False))
+
+
+def _step(tracker: TargetTracker, history: PoseHistory, m: RangeMeasurement, reject: Any) -> ReplayStep:
+    pos = history.at(m.time_s)
+    if pos is None:
+        reject(NO_POSITION)
+        return ReplayStep(m.time_s, m.range_m, None, False, tracker.estimate(), None)
+    prior = tracker.estimate_at(m.time_s)
+    upd = tracker.process(m, (pos.north, pos.east))
+    return ReplayStep(m.time_s, m.range_m, (pos.north, pos.east), upd.accepted, upd.estimate, prior)
+
+
+# --- the command ------------------------------------------------------------------------------
+
+
+def summary(r: ReplayReport) -> str:
+    lines = [f"{r.path}: range source {r.range_source}"]
+    lines.append(f"  ranges: {r.range_records} records, {r.ranges_valid} valid, "
+                 f"{r.ranges_replayed} replayed, {r.ranges_accepted} accepted by the tracker; "
+                 f"{r.reinitialisations} re-initialisation(s)")
+    if r.rejections:
+        lines.append("  not used: " + ", ".join(f"{k} {v}" for k, v in sorted(r.rejections.items())))
+    if r.other_distance_sensors:
+        lines.append(f"  ignored {r.other_distance_sensors} DISTANCE_SENSOR from other sources "
+                     f"(e.g. the vehicle's own rangefinder)")
+    lines.append(f"  positions: {r.positions} LOCAL_POSITION_NED")
+    est = r.final_estimate
+    if est is not None:
+        lines.append(f"  final estimate at t={est.time_s:.2f} s: north {est.position[0]:.2f} m, "
+                     f"east {est.position[1]:.2f} m, 1-sigma {est.position_sigma_m:.2f} m")
+    if r.logged_estimates:
+        lines.append(f"  vs the {r.logged_estimates} logged estimates (RL_EST, "
+                     f"{r.compared_estimates} compared): max difference {_fmt(r.max_diff_m)} m, "
+                     f"final {_fmt(r.final_diff_m)} m")
+    else:
+        lines.append("  no logged estimates (RL_EST) in this tlog: nothing to compare with")
+    if r.truth is not None:
+        tr = r.truth
+        marks = [(t, tr.at(t)) for t in (5.0, 10.0, 20.0, 30.0, 45.0, 60.0) if t <= (tr.times_s or [0])[-1]]
+        marks_text = ", ".join(f"t={t:.0f} s {e:.2f} m" for t, e in marks if e is not None)
+        lines.append(f"  error vs truth: {marks_text}")
+        settled = tr.settled_below(5.0)
+        lines.append(f"  final {tr.final_error_m:.2f} m; last {TAIL_S:.0f} s mean "
+                     f"{tr.tail_mean_error_m:.2f} m, max {tr.tail_max_error_m:.2f} m; below 5 m from "
+                     f"{'never' if settled is None else f't={settled:.1f} s'}; "
+                     f"observer vs truth vehicle max {tr.observer_mismatch_max_m:.2f} m")
+    return "\n".join(lines)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("tlog", metavar="FILE.tlog",
+                        help="a tlog written by the service (or any MAVProxy tlog)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="the service's YAML config (range source ids, estimator); default: defaults")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="overrides",
+                        help="override a config key, e.g. estimator.q=0.001 (YAML value; repeatable)")
+    parser.add_argument("--truth", metavar="FILE",
+                        help="truth CSV (t, vn, ve, tn, te, mode) to report the error against")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+
+
+def load_config(path: str | None, overrides: list[str] | tuple[str, ...] = ()) -> AppConfig:
+    """The service config (or the defaults) with SECTION.KEY=VALUE overrides; ConfigError names the key."""
+    data = {} if path is None else load_yaml(path)
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        parts = [p for p in key.strip().split(".") if p]
+        if not sep or not parts:
+            raise ConfigError(key, f"--set {item}: expected SECTION.KEY=VALUE")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise ConfigError(key, f"--set {item}: the value is not valid YAML") from None
+        node = data
+        for p in parts[:-1]:
+            child = node.get(p)
+            node[p] = child = dict(child) if isinstance(child, dict) else {}
+            node = child
+        node[parts[-1]] = value
+    return from_mapping(AppConfig, data)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        app = load_config(args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"rangeloc-mav replay: {args.config or 'config'}: {exc}", file=sys.stderr)
+        return EXIT_USER
+    if not Path(args.tlog).is_file():
+        print(f"rangeloc-mav replay: {args.tlog}: no such file", file=sys.stderr)
+        return EXIT_USER
+    try:
+        truth = load_truth(args.truth) if args.truth else None
+    except (OSError, ValueError) as exc:
+        print(f"rangeloc-mav replay: {exc}", file=sys.stderr)
+        return EXIT_USER
+    report = replay_tlog(args.tlog, app_config=app, truth=truth)
+    if args.json:
+        print(json.dumps(report.to_json()))
+    else:
+        print(summary(report))
+    return 0
