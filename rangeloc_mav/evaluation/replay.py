@@ -54,6 +54,7 @@ class ReplayStep:
 
     time_s: float  # the range's time_boot_ms, s
     range_m: float
+    sigma_m: float  # the noise the tracker used for it, m
     observer: tuple[float, float] | None  # interpolated (north, east), None: no position then
     accepted: bool
     estimate: Estimate | None  # the replayed tracker's estimate after this range
@@ -64,7 +65,8 @@ class ReplayStep:
 class Setpoint:
     """A SET_POSITION_TARGET_LOCAL_NED the service sent (link 3)."""
 
-    time_s: float  # its time_boot_ms, s
+    wall_s: float  # the tlog record's time (Unix s): its time_boot_ms repeats, it is the sender's guess
+    time_s: float  # wall_s mapped onto the autopilot's boot clock (ReplayReport.boot_time)
     yaw: float  # rad
     vn: float
     ve: float
@@ -142,6 +144,8 @@ class ReplayReport:
     max_diff_m: float | None = None  # max |replayed - logged| position, m
     final_diff_m: float | None = None  # at the last logged estimate, m
     truth: TruthComparison | None = None
+    # boot_s = clock[0] + clock[1] * wall_s, fitted on the range records' (arrival, time_boot_ms)
+    clock: tuple[float, float] = (0.0, 1.0)
     steps: list[ReplayStep] = field(default_factory=list, repr=False)
     logged: list[Estimate] = field(default_factory=list, repr=False)
     decisions: list[Any] = field(default_factory=list, repr=False)  # DecisionRecord
@@ -288,9 +292,10 @@ def replay_tlog(
 
     app_config (the service's config) gives the range source and autopilot ids and, unless
     estimator_config is given, the estimator; by default both are the service's defaults.
-    use_covariance: take each DISTANCE_SENSOR's covariance as its noise; None: the config's
-    range_source.use_covariance when it has one, else False (the fixture radio's covariance
-    field is not its noise: 100 or 1 cm^2 for a 1 m sigma).
+    use_covariance: take each DISTANCE_SENSOR's covariance as its noise; None: as the service
+    does (the config's range_source.use_covariance when it has one, else MessageFilter's
+    default, True). The shared recordings' radio fills the field with 100 or 1 cm^2 for a 1 m
+    sigma: replay them with use_covariance=False.
     """
     app = app_config if app_config is not None else AppConfig()
     cfg = estimator_config if estimator_config is not None else app.estimator
@@ -304,10 +309,11 @@ def replay_tlog(
         use_covariance=_use_covariance(app) if use_covariance is None else use_covariance,
     )
     tracker = TargetTracker(cfg)
-    # Large enough never to drop a sample the service would still have held.
-    history = PoseHistory(max_samples=4096)
+    history = PoseHistory()  # as the service builds it: the same holding and gap rules
     report = ReplayReport(path=str(path), range_source=source.label)
     rejections: dict[str, int] = {}
+    stamps: list[tuple[float, float]] = []  # (arrival Unix s, time_boot_ms s) of the range records
+    sent: list[tuple[float, float, float, float]] = []
 
     def reject(reason: str) -> None:
         rejections[reason] = rejections.get(reason, 0) + 1
@@ -326,8 +332,7 @@ def replay_tlog(
             continue
         if rec.link_number == LINK_SENT:
             if mtype == "SET_POSITION_TARGET_LOCAL_NED":
-                report.setpoints.append(Setpoint(msg.time_boot_ms / 1000.0, float(msg.yaw),
-                                                 float(msg.vx), float(msg.vy)))
+                sent.append((rec.time_us / 1e6, float(msg.yaw), float(msg.vx), float(msg.vy)))
             continue
         if rec.link_number not in (LINK_AUTOPILOT, LINK_RANGE):
             continue
@@ -337,15 +342,14 @@ def replay_tlog(
         if mtype == "DISTANCE_SENSOR":
             if is_source_range:
                 report.range_records += 1
+                stamps.append((rec.time_us / 1e6, msg.time_boot_ms / 1000.0))
                 if report.first_range_time_s is None:
                     report.first_range_time_s = msg.time_boot_ms / 1000.0
             else:
                 report.other_distance_sensors += 1
         ev = filt.classify(msg)
         if isinstance(ev, PositionEvent):
-            if ev.reset:
-                history.clear()
-            history.add(ev.sample)
+            history.add(ev.sample)  # as the service: PoseHistory itself restarts when time goes back
             report.positions += 1
             report.positions_track.append((ev.sample.time_s, ev.sample.north, ev.sample.east))
         elif isinstance(ev, RangeEvent):
@@ -354,6 +358,9 @@ def replay_tlog(
         elif isinstance(ev, Rejected) and is_source_range:
             reject(ev.reason)
 
+    report.clock = boot_clock(stamps)
+    a, b = report.clock
+    report.setpoints = [Setpoint(w, a + b * w, yaw, vn, ve) for w, yaw, vn, ve in sent]
     for reason, n in tracker.rejections_by_reason.items():
         rejections[reason] = rejections.get(reason, 0) + n
     report.rejections = rejections
@@ -371,18 +378,41 @@ def replay_tlog(
     return report
 
 
+def boot_clock(stamps: list[tuple[float, float]]) -> tuple[float, float]:
+    """(a, b) with boot_s ~ a + b * wall_s, least squares over (wall, boot) pairs.
+
+    The autopilot's boot clock may run at another rate than the wall clock (1.5 % slower in
+    the PX4 recording), so an offset alone drifts by about a second a minute. With fewer than
+    2 s of pairs the rate is taken as 1.
+    """
+    if not stamps:
+        return (0.0, 1.0)
+    w0, s0 = stamps[0]
+    if stamps[-1][0] - w0 < 2.0:
+        return (s0 - w0, 1.0)
+    n = len(stamps)
+    mw = sum(w - w0 for w, _ in stamps) / n
+    ms = sum(s - s0 for _, s in stamps) / n
+    cov = sum((w - w0 - mw) * (s - s0 - ms) for w, s in stamps)
+    var = sum((w - w0 - mw) ** 2 for w, _ in stamps)
+    b = cov / var
+    # boot = s0 + ms + b * (wall - w0 - mw)
+    return (s0 + ms - b * (w0 + mw), b)
+
+
 def _use_covariance(app: AppConfig) -> bool:
-    return bool(getattr(app.range_source, "use_covariance", False))
+    return bool(getattr(app.range_source, "use_covariance", MessageFilter.use_covariance))
 
 
 def _step(tracker: TargetTracker, history: PoseHistory, m: RangeMeasurement, reject: Any) -> ReplayStep:
+    sigma = tracker.config.sigma_r if m.sigma_m is None else m.sigma_m
     pos = history.at(m.time_s)
     if pos is None:
         reject(NO_POSITION)
-        return ReplayStep(m.time_s, m.range_m, None, False, tracker.estimate(), None)
+        return ReplayStep(m.time_s, m.range_m, sigma, None, False, tracker.estimate(), None)
     prior = tracker.estimate_at(m.time_s)
     upd = tracker.process(m, (pos.north, pos.east))
-    return ReplayStep(m.time_s, m.range_m, (pos.north, pos.east), upd.accepted, upd.estimate, prior)
+    return ReplayStep(m.time_s, m.range_m, sigma, (pos.north, pos.east), upd.accepted, upd.estimate, prior)
 
 
 # --- the command ------------------------------------------------------------------------------
@@ -435,6 +465,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a config key, e.g. estimator.q=0.001 (YAML value; repeatable)")
     parser.add_argument("--truth", metavar="FILE",
                         help="truth CSV (t, vn, ve, tn, te, mode) to report the error against")
+    parser.add_argument("--ignore-covariance", action="store_true",
+                        help="ignore DISTANCE_SENSOR.covariance and use estimator.sigma_r (the shared "
+                             "recordings' radio fills it with something that is not its noise)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
 
 
@@ -473,7 +506,8 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"rangeloc-mav replay: {exc}", file=sys.stderr)
         return EXIT_USER
-    report = replay_tlog(args.tlog, app_config=app, truth=truth)
+    report = replay_tlog(args.tlog, app_config=app, truth=truth,
+                         use_covariance=False if args.ignore_covariance else None)
     if args.json:
         print(json.dumps(report.to_json()))
     else:
