@@ -631,7 +631,9 @@ class Vehicle:
                 r = ap.set_custom_mode(self.t, int(p[1]))
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, us = int(p[0]), p[1]
-            if mid not in self.builders or mid == M.MAVLINK_MSG_ID_HEARTBEAT:
+            # HEARTBEAT may be asked faster too (PX4 and ArduPilot both stream it per link): a
+            # companion sees a mode change sooner than the 1 Hz default shows it.
+            if mid not in self.builders:
                 r = Result(M.MAV_RESULT_DENIED)
             else:
                 default = self.default_intervals().get(mid, 1.0)
