@@ -21,8 +21,8 @@ from rangeloc_mav.evaluation.closed_loop import (
     strategy_names,
     true_process_q,
 )
+from rangeloc_mav.guidance.law import information_gain
 from rangeloc_mav.guidance.reference import pso_heading
-from rangeloc_mav.guidance.strategies import information_gain
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
 PAPER = SCENARIOS / "paper.yaml"
