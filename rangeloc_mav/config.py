@@ -415,13 +415,17 @@ class AppConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     signing: SigningConfig = field(default_factory=SigningConfig)
-    backend: Literal["pymavlink"] = "pymavlink"  # the link implementation (one interface)
+    # the link implementation behind one interface: pymavlink (our codec) or mavsdk (MAVSDK 4.x over
+    # the same transport, docs/mavsdk.md)
+    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
     # SITL only: the simulated vehicle's clock runs this many times faster than the wall clock;
     # every service timer (setpoint rate, heartbeat, timeouts) is scaled to the vehicle's clock.
     time_scale: float = 1.0
 
     def __post_init__(self) -> None:
         require(0.1 <= self.time_scale <= 50.0, "time_scale", "must be in [0.1, 50]")
+        require(self.backend != "mavsdk" or self.signing.key_file is None, "signing.key_file",
+                "MAVSDK has no MAVLink signing: use backend: pymavlink")
         if self.range_link.url is not None:
             require(self.range_link.url != self.link.url, "range_link.url", "must differ from link.url")
 

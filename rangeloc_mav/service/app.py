@@ -24,7 +24,7 @@ import math
 import signal
 import time
 from collections import Counter
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -33,8 +33,9 @@ from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import MavCodec
 from rangeloc_mav.mavlink.codec import SigningConfig as CodecSigning
-from rangeloc_mav.mavlink.link import MavlinkLink
+from rangeloc_mav.mavlink.link import LinkStats, MavlinkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter
+from rangeloc_mav.mavlink.transport import LinkError
 from rangeloc_mav.pose_history import PoseHistory
 from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer
 from rangeloc_mav.service.supervisor import (
@@ -43,6 +44,7 @@ from rangeloc_mav.service.supervisor import (
     EngageCommand,
     State,
     StateChange,
+    Stream,
     Supervisor,
     TakeoffCommand,
     limit_standoff,
@@ -69,6 +71,28 @@ STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
 FAMILY_CODES = {"tangent": 0, "orthogonal": 1, "arc_end": 2, "previous": 3}
 # Range rejections that are not about our sensor (another stream on the same component).
 _NOT_OUR_RANGE = frozenset({"other sensor", "wrong system", "wrong component"})
+
+
+class VehicleLink(Protocol):
+    """What the service needs from its autopilot link; MavlinkLink (pymavlink) and MavsdkLink (MAVSDK).
+
+    Events come in as decoded pymavlink messages through the on_message callback given at
+    construction (the same MessageFilter classifies them for both backends); `send` takes the
+    service's pymavlink messages (setpoints, mode/arm/takeoff commands, rate requests, STATUSTEXT,
+    HEARTBEAT) and carries them its own way; `codec` encodes the service's tlog records.
+    """
+
+    name: str
+    codec: MavCodec
+
+    @property
+    def stats(self) -> LinkStats: ...
+
+    async def open(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def send(self, msg: Any) -> bool: ...
 
 
 class Service:
@@ -99,7 +123,7 @@ class Service:
         )
         self.gate = WatchdogGate(HealthPolicy(link_stale_s=max(15.0, 3 * config.safety.link_timeout)))
         self.tlog: TlogWriter | None = None
-        self.link: MavlinkLink | None = None
+        self.link: VehicleLink | None = None
         self.range_link: MavlinkLink | None = None
         self.flavour: str | None = None if config.autopilot.flavour == "auto" else config.autopilot.flavour
         self.yaw: float | None = None
@@ -141,10 +165,11 @@ class Service:
             log.info("tlog %s", self.tlog.path)
         signing = cfg.signing.key_file
         own = (cfg.own_system_id, cfg.identity.component_id)
-        self.link = MavlinkLink(
+        link_cls, extra = self._link_backend()
+        self.link = link_cls(
             _with_baud(cfg.link.url, cfg.link.baud),
             MavCodec(*own, CodecSigning(signing, link_id=0) if signing else None),
-            self._on_message, self.tlog, LINK_AUTOPILOT, expect_system=cfg.autopilot.system_id,
+            self._on_message, self.tlog, LINK_AUTOPILOT, expect_system=cfg.autopilot.system_id, **extra,
         )
         if cfg.range_link.url is not None:
             self.range_link = MavlinkLink(
@@ -170,6 +195,19 @@ class Service:
         finally:
             await self._shutdown()
         return 0
+
+    def _link_backend(self) -> tuple[Any, dict[str, Any]]:
+        """The autopilot link class for config.backend and its extra arguments."""
+        if self.config.backend != "mavsdk":
+            return MavlinkLink, {}
+        try:  # lazy: only this backend needs the mavsdk package
+            from rangeloc_mav.mavlink.mavsdk_link import MavsdkLink
+        except ImportError as exc:
+            raise LinkError(f"backend mavsdk needs the mavsdk package (pip install mavsdk): {exc}") from None
+        # MAVSDK re-sends the last setpoint by itself: it must know when the supervisor says stop,
+        # and a silent streamer (10 periods, at least 1 s) stops it too.
+        return MavsdkLink, {"streaming": lambda: self.streamer.stream != Stream.NONE,
+                            "setpoint_timeout_s": max(10 * self.streamer.period, 1.0)}
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop commanding now (never disarm: the vehicle keeps its own hold/failsafe), then exit."""
