@@ -11,6 +11,7 @@ import math
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -18,7 +19,7 @@ from rangeloc_mav import cli
 from rangeloc_mav.config import AppConfig, EstimatorConfig, from_mapping
 from rangeloc_mav.estimation.tracker import TargetTracker
 from rangeloc_mav.evaluation.replay import ReplayReport, replay_tlog
-from rangeloc_mav.evaluation.tlog_plot import plot_tlog
+from rangeloc_mav.evaluation.tlog_plot import plot_tlog, turn_rates
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter, read_tlog
 from rangeloc_mav.pose_history import PoseHistory
@@ -174,6 +175,31 @@ def test_replay_measures_a_difference_from_logged_estimates(tmp_path: Path) -> N
     assert other.max_diff_m is not None and other.max_diff_m > 10.0
 
 
+# --- a tlog written by the service itself (rangeloc-mav demo, PX4 flavour) ---------------------
+
+SERVICE_TLOG = FIXTURES / "replay-service-px4-demo.tlog"
+DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0}}  # what the demo flew with
+
+
+def test_replay_reads_the_services_own_records() -> None:
+    r = replay_tlog(SERVICE_TLOG, app_config=from_mapping(AppConfig, DEMO_CONFIG))
+    assert r.range_records == r.ranges_replayed == 251
+    assert r.other_distance_sensors > 200  # the stub's PX4 flavour has the downward rangefinder too
+    assert r.logged_estimates == r.compared_estimates == 251  # one RL_EST per range
+    assert r.logged_decisions > 150
+    # Same ranges, same pairing: a converged estimate lands on the logged one (0.02 m when the
+    # fixture was cut; exactly 0.000 m over the whole flight with the estimator it flew).
+    assert r.final_diff_m is not None and r.final_diff_m < 1.0
+
+
+def test_turn_rate_from_logged_decisions_respects_the_limit() -> None:
+    r = replay_tlog(SERVICE_TLOG, app_config=from_mapping(AppConfig, DEMO_CONFIG))
+    t, rate, source = turn_rates(r)
+    assert source == "RL_CMD heading" and len(t) > 150
+    assert np.abs(rate).max() <= 1.0 * (1 + 1e-5)  # float32 headings in the record
+    assert np.abs(rate).max() > 0.9  # the law did turn at the limit: the check is not vacuous
+
+
 # --- the commands -----------------------------------------------------------------------------
 
 
@@ -199,10 +225,10 @@ def test_plot_writes_pngs_for_a_recording(tmp_path: Path, capsys: pytest.Capture
     _check_pngs(paths, out, "replay-px4-offboard")
 
 
-def test_plot_uses_logged_estimates(service_tlog: tuple[Path, int], tmp_path: Path) -> None:
+def test_plot_uses_logged_estimates(tmp_path: Path) -> None:
     notes: list[str] = []
-    paths = plot_tlog(service_tlog[0], tmp_path, app_config=from_mapping(AppConfig, {}), notes=notes)
-    _check_pngs(paths, tmp_path, service_tlog[0].stem)
+    paths = plot_tlog(SERVICE_TLOG, tmp_path, app_config=from_mapping(AppConfig, DEMO_CONFIG), notes=notes)
+    _check_pngs(paths, tmp_path, SERVICE_TLOG.stem)
     assert not any("RL_EST" in n for n in notes)
     assert not any("limit unknown" in n for n in notes)  # the config gives the turn-rate limit
 
