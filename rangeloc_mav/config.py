@@ -219,7 +219,7 @@ class GuidanceConfig:
     standoff_min: float = 15.0  # m, band strategy: inner edge of the range band
     range_max: float = 40.0  # m, band strategy: outer edge of the range band
     band_hysteresis: float = 2.0  # m, band strategy: no chattering at the edges
-    band_reach_share: float = 0.5  # band strategy: share of the fastest possible range change it asks for
+    band_reach_share: float = 0.8  # band strategy: share of the fastest possible range change it asks for
 
     def __post_init__(self) -> None:
         require(self.speed > 0 and math.isfinite(self.speed), "speed", "must be > 0")
