@@ -293,7 +293,7 @@ class RangeSourceConfig:
 class AutopilotConfig:
     """The vehicle: whose heartbeats count (a GCS heartbeat is not the vehicle's)."""
 
-    system_id: int = 1
+    system_id: int = 1  # the vehicle: only its component-1 heartbeats count
     component_id: int = 1  # MAV_COMP_ID_AUTOPILOT1
     flavour: Literal["auto", "px4", "ardupilot"] = "auto"  # auto: from HEARTBEAT.autopilot
 
@@ -320,8 +320,8 @@ class ServiceGuidanceConfig(GuidanceConfig):
 
     setpoint_rate: float = 10.0  # Hz, SET_POSITION_TARGET_LOCAL_NED stream rate (PX4 needs > 2)
     altitude: float = 15.0  # m above home, held with a P controller on vd
-    altitude_gain: float = 0.5  # 1/s, vd = gain * altitude error
-    max_vertical_speed: float = 1.5  # m/s, |vd| limit of the altitude controller
+    altitude_gain: float = 0.8  # 1/s, vd = gain * altitude error
+    max_vertical_speed: float = 2.0  # m/s, |vd| limit of the altitude controller
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -360,7 +360,7 @@ class SafetyConfig:
 
     geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds
     min_standoff: float = 5.0  # m from the target estimate; inward velocity is removed inside it
-    max_data_age: float = 0.5  # s, position or range data older than this stops commanding
+    max_data_age: float = 1.0  # s, position or range data older than this stops commanding
     link_timeout: float = 3.0  # s without an autopilot HEARTBEAT = link lost
 
     def __post_init__(self) -> None:

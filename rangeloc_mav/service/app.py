@@ -363,6 +363,10 @@ class Service:
         heading = self.yaw if self.yaw is not None else (
             math.atan2(pose.ve, pose.vn) if math.hypot(pose.vn, pose.ve) > 0.5 else 0.0)
         own = OwnState(m.time_s, (pose.north, pose.east), (pose.vn, pose.ve), heading)
+        if self.supervisor.stream != Stream.GUIDANCE:
+            # Not flying the law: the next flown heading must turn from the vehicle's real heading,
+            # not from a chain of headings nobody flew.
+            self.localiser.last_command = None
         result = self.localiser.step(m, own)
         up = result.update
         if up.accepted:
@@ -373,26 +377,31 @@ class Service:
         if est is not None:
             self._record(mm.estimate_record(est))
         cmd = result.command
+        velocity: tuple[float, float] | None = None
         if cmd is not None and est is not None:
             velocity, limited = limit_standoff(cmd.velocity, own.position, est.position,
                                                self.config.safety.min_standoff)
-            if self._last_cmd is not None and cmd.time_s > self._last_cmd[0]:
-                dh = math.remainder(cmd.heading - self._last_cmd[1], 2 * math.pi)
-                rate = abs(dh) / (cmd.time_s - self._last_cmd[0])
-                self.max_abs_turn_rate = max(self.max_abs_turn_rate, rate)
-            self._last_cmd = (cmd.time_s, cmd.heading)
+            self.commands_sent["standoff_limited"] += int(limited)
             self.streamer.set_command(velocity, cmd.yaw)
-            d = cmd.decision
-            self._record(mm.decision_record(
-                cmd.time_s, heading=cmd.heading, objective=d.gain, family=FAMILY_CODES.get(d.family, -1),
-                turn_limited=d.turn_limited, range_m=m.range_m, vn=velocity[0], ve=velocity[1],
-                yaw=cmd.yaw, observer_north=pose.north, observer_east=pose.east, observer_down=pose.down,
-                state_code=STATE_CODES[self.supervisor.state],
-            ))
-            if limited:
-                self.commands_sent["standoff_limited"] += 1
         valid = est is not None and est.healthy
         self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged))
+        if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:
+            self._record_decision(cmd, velocity, m.range_m, pose)
+
+    def _record_decision(self, cmd: Any, velocity: tuple[float, float], range_m: float, pose: Any) -> None:
+        """A flown guidance decision: RL_CMD in the tlog, and the turn-rate counter."""
+        if self._last_cmd is not None and cmd.time_s > self._last_cmd[0]:
+            dh = math.remainder(cmd.heading - self._last_cmd[1], 2 * math.pi)
+            rate = abs(dh) / (cmd.time_s - self._last_cmd[0])
+            self.max_abs_turn_rate = max(self.max_abs_turn_rate, rate)
+        self._last_cmd = (cmd.time_s, cmd.heading)
+        d = cmd.decision
+        self._record(mm.decision_record(
+            cmd.time_s, heading=cmd.heading, objective=d.gain, family=FAMILY_CODES.get(d.family, -1),
+            turn_limited=d.turn_limited, range_m=range_m, vn=velocity[0], ve=velocity[1],
+            yaw=cmd.yaw, observer_north=pose.north, observer_east=pose.east, observer_down=pose.down,
+            state_code=STATE_CODES[self.supervisor.state],
+        ))
 
     # --- send ---------------------------------------------------------------------------------
 

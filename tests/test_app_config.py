@@ -1,0 +1,100 @@
+"""AppConfig: defaults, the example file, errors that name the dotted key, the generated reference."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from rangeloc_mav.config import AppConfig, ConfigError, from_mapping, load_app_config
+from rangeloc_mav.service import config_docs
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_defaults() -> None:
+    c = AppConfig()
+    assert c.link.url == "udpin:127.0.0.1:14540"
+    assert (c.range_source.component_id, c.range_source.sensor_id) == (158, 7)
+    assert (c.own_system_id, c.identity.component_id) == (1, 191)
+    assert c.engagement.policy == "wait_for_pilot" and not c.engagement.arm and not c.engagement.takeoff
+    assert c.guidance.setpoint_rate >= 5 and c.backend == "pymavlink"
+    assert c.guidance.core().speed == c.guidance.speed
+
+
+def test_example_config_loads() -> None:
+    c = load_app_config(REPO / "config" / "rangeloc-mav.yaml")
+    assert c.link.url == "udpin:127.0.0.1:14540"  # what `rangeloc-mav sitl` sends to by default
+    assert c.estimator.init.mode == "ring"
+
+
+def test_own_and_range_ids_follow_the_vehicle() -> None:
+    c = from_mapping(AppConfig, {"autopilot": {"system_id": 7}})
+    assert c.own_system_id == 7 and c.range_system_id == 7
+    c = from_mapping(AppConfig, {"autopilot": {"system_id": 7}, "identity": {"system_id": 9},
+                                 "range_source": {"system_id": 3}})
+    assert c.own_system_id == 9 and c.range_system_id == 3
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"bogus": 1}, "bogus"),
+        ({"safety": {"geofence": 1}}, "safety.geofence"),
+        ({"safety": {"max_data_age": "1"}}, "safety.max_data_age"),
+        ({"safety": {"max_data_age": 0}}, "safety.max_data_age"),
+        ({"safety": {"link_timeout": 0.5}}, "safety.link_timeout"),
+        ({"guidance": {"setpoint_rate": 4.9}}, "guidance.setpoint_rate"),
+        ({"guidance": {"speed": -1}}, "guidance.speed"),
+        ({"guidance": {"altitude": 0}}, "guidance.altitude"),
+        ({"link": {"url": "udpin:localhost"}}, "link.url"),
+        ({"link": {"baud": 0}}, "link.baud"),
+        ({"range_link": {"url": "udpin:127.0.0.1:14540"}}, "range_link.url"),
+        ({"range_source": {"component_id": 300}}, "range_source.component_id"),
+        ({"autopilot": {"flavour": "inav"}}, "autopilot.flavour"),
+        ({"identity": {"component_id": 0}}, "identity.component_id"),
+        ({"engagement": {"arm": True}}, "engagement.arm"),
+        ({"engagement": {"policy": "auto_engage", "takeoff": True}}, "engagement.takeoff"),
+        ({"estimator": {"init": {"mode": "guess"}}}, "estimator.init.mode"),
+        ({"logging": {"level": "LOUD"}}, "logging.level"),
+        ({"logging": {"tlog_max_total_bytes": 10}}, "logging.tlog_max_total_bytes"),
+        ({"signing": {"key_file": ""}}, "signing.key_file"),
+        ({"backend": "serialport"}, "backend"),
+        ({"time_scale": 0}, "time_scale"),
+        ({"guidance": [1]}, "guidance"),
+    ],
+)
+def test_errors_name_the_dotted_key(data: dict[str, object], key: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        from_mapping(AppConfig, data)
+    assert exc.value.key == key
+    assert str(exc.value).startswith(key + ":")
+
+
+def test_load_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_app_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("link: [\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_app_config(bad)
+
+
+def _leaf_keys(cls: type, prefix: str = "") -> list[str]:
+    out = []
+    for f in dataclasses.fields(cls):
+        value = getattr(cls(), f.name)
+        if dataclasses.is_dataclass(value):
+            out += _leaf_keys(type(value), f"{prefix}{f.name}.")
+        else:
+            out.append(prefix + f.name)
+    return out
+
+
+def test_configuration_reference_lists_every_key_and_is_current() -> None:
+    doc = (REPO / "docs" / "configuration.md").read_text()
+    for key in _leaf_keys(AppConfig):
+        assert f"| `{key}` |" in doc, f"{key} missing from docs/configuration.md"
+    assert doc == config_docs.render(), (
+        "docs/configuration.md is stale: python -m rangeloc_mav.service.config_docs > docs/configuration.md")

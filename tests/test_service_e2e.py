@@ -1,0 +1,174 @@
+"""End to end: the real SITL stub and the real service, two processes over UDP loopback, at speed-up.
+
+A pilot/GCS client (rangeloc_mav.service.demo.Pilot) engages on its own stub link, as a person
+would. Each flight is bounded (the demo's own timeouts plus pytest-timeout) and every process
+is stopped (SIGTERM, then SIGKILL) by the demo's `finally`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from pymavlink import mavutil
+
+from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
+from rangeloc_mav.service import demo
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(90)]
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "config" / "scenarios" / "paper.yaml"
+SPEEDUP = 8.0
+ERROR_BOUND_M = 6.0  # final estimate vs truth after 30 s (typically 0.1-2 m; up to ~5 m seen when the
+# ring-bank start collapses onto a biased hypothesis, an estimator matter)
+TURN_RATE = 1.0  # rad/s, the paper scenario's limit (the demo takes the scenario's guidance limits)
+
+
+def scenario_with(tmp: Path, faults: list[dict[str, Any]]) -> Path:
+    data = yaml.safe_load(PAPER.read_text())
+    data["faults"] = faults
+    path = tmp / "scenario.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def fly(tmp: Path, autopilot: str, *, scenario: Path = PAPER, duration: float = 30.0,
+        overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    args = argparse.Namespace(
+        duration=duration, speedup=SPEEDUP, autopilot=autopilot, port=demo.free_udp_port(), out=str(tmp),
+        json=True, scenario=str(scenario), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True,
+        config_overrides=overrides or {},
+    )
+    result = demo.fly(args)
+    assert result["outcome"] == "flown", Path(result["service_log"]).read_text()[-3000:]
+    return result
+
+
+def sent_with_vehicle_time(tlog: str) -> list[tuple[float, Any]]:
+    """Messages we sent, each with the vehicle time last heard from the autopilot before it."""
+    vt = 0.0
+    out = []
+    for rec in read_tlog(tlog):
+        if rec.link_number == LINK_AUTOPILOT and hasattr(rec.msg, "time_boot_ms"):
+            vt = max(vt, rec.msg.time_boot_ms / 1000.0)
+        elif rec.link_number == LINK_SENT:
+            out.append((vt, rec.msg))
+    return out
+
+
+@pytest.fixture(scope="module")
+def px4_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    return fly(tmp_path_factory.mktemp("px4"), "px4")
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_target_localised_and_turn_limit_holds(
+    autopilot: str, px4_flight: dict[str, Any], tmp_path: Path
+) -> None:
+    r = px4_flight if autopilot == "px4" else fly(tmp_path, "ardupilot")
+    assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
+    assert "tracking" in r["states"]
+    assert r["ranges_accepted"] > 100
+    # the turn limit in the commanded headings (RL_CMD records, vehicle time), float32 slack
+    assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
+    # and in the setpoints' yaw: no step above max_turn_rate x period between consecutive setpoints
+    sent = sent_with_vehicle_time(r["tlog"])
+    yaws = [m.yaw for _, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    steps = [abs(math.remainder(b - a, 2 * math.pi)) for a, b in itertools.pairwise(yaws)]
+    assert steps and max(steps) <= TURN_RATE * 0.1 + 1e-3
+
+
+def test_tlog_reads_back_with_mavutil(px4_flight: dict[str, Any]) -> None:
+    r = px4_flight
+    conn = mavutil.mavlink_connection(r["tlog"])
+    counts: dict[str, int] = {}
+    while (msg := conn.recv_match()) is not None:
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
+    conn.close()
+    assert counts == r["message_counts"]  # the demo's own reading agrees
+    assert counts["SET_POSITION_TARGET_LOCAL_NED"] == r["setpoints_sent"]
+    assert counts["DEBUG_FLOAT_ARRAY"] == r["estimates"] + r["decisions"]
+    assert r["estimates"] >= r["ranges_accepted"]  # one RL_EST per processed range
+    assert counts["LOCAL_POSITION_NED"] > 10 * 25  # 20 Hz requested, 25 s and more
+    assert counts["HEARTBEAT"] > 25 and counts["DISTANCE_SENSOR"] > 200
+    assert counts["COMMAND_LONG"] >= len(["LPN", "HB", "ATT", "DS", "HOME", "ESS"])  # rate requests
+    sent = {m.get_type() for _, m in sent_with_vehicle_time(r["tlog"])}
+    assert {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "STATUSTEXT"} <= sent
+
+
+def test_sigterm_exits_zero_fast_and_tlog_is_complete(px4_flight: dict[str, Any]) -> None:
+    r = px4_flight
+    assert r["service_exit_code"] == 0 and r["service_exit_s"] < 2.0
+    assert r["states"][-1] == "stopped"  # the last record was written: nothing cut off
+    data = Path(r["tlog"]).read_bytes()
+    records = list(read_tlog(r["tlog"], include_unknown=True))
+    assert sum(8 + len(rec.msg.get_msgbuf()) for rec in records) == len(data)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("autopilot", "mode"), [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_pilot_mode_change_stops_setpoints_and_no_reengage(
+    autopilot: str, mode: str, tmp_path: Path
+) -> None:
+    fault_t = 22.0
+    scenario = scenario_with(tmp_path, [{"time": fault_t, "kind": "pilot_mode", "mode": mode}])
+    r = fly(tmp_path, autopilot, scenario=scenario, duration=22.0)
+    sent = sent_with_vehicle_time(r["tlog"])
+    setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert setpoints and min(setpoints) < fault_t - 5  # it was commanding before
+    assert max(setpoints) <= fault_t + 0.5, f"setpoints until {max(setpoints):.2f} s, pilot at {fault_t} s"
+    mode_cmds = [m for vt, m in sent if m.get_type() == "COMMAND_LONG"
+                 and m.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE]
+    assert mode_cmds == []  # never re-enters the mode itself
+    assert r["state"] == "standby"
+    assert any("pilot" in m.text for _, m in sent if m.get_type() == "STATUSTEXT")
+
+
+@pytest.mark.slow
+def test_link_drop_is_survived_and_reported(tmp_path: Path) -> None:
+    drop_t, drop_s = 25.0, 4.0
+    scenario = scenario_with(tmp_path, [{"time": drop_t, "kind": "link_drop", "duration": drop_s}])
+    r = fly(tmp_path, "px4", scenario=scenario, duration=30.0)
+    assert r["service_exit_code"] == 0
+    states = r["states"]
+    assert "tracking" in states and "failsafe" in states
+    assert states.index("failsafe") > states.index("tracking")
+    sent = sent_with_vehicle_time(r["tlog"])
+    texts = [m.text for _, m in sent if m.get_type() == "STATUSTEXT"]
+    assert any("failsafe" in t for t in texts)
+    # the link came back: the autopilot is heard after the drop, and our heartbeats go on
+    heard = [rec.msg.time_boot_ms / 1000 for rec in read_tlog(r["tlog"])
+             if rec.link_number == LINK_AUTOPILOT and rec.msg.get_type() == "LOCAL_POSITION_NED"]
+    assert max(heard) > drop_t + drop_s + 3
+    assert any(vt > drop_t + drop_s + 3 for vt, m in sent if m.get_type() == "HEARTBEAT")
+    # resuming is a decision (resume_after_failsafe: false): no setpoints after the stop
+    setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert max(setpoints) <= drop_t + 1.5
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("safety:\n  max_data_age: -1\n", "safety.max_data_age"),
+        ("guidance:\n  setpoint_rate: 2\n", "guidance.setpoint_rate"),
+        ("link:\n  url: udp:nowhere\n", "link.url"),
+        ("estimator:\n  sigma_rr: 1\n", "estimator.sigma_rr"),
+        ("engagement:\n  policy: grab\n", "engagement.policy"),
+    ],
+)
+def test_bad_config_exits_2_naming_the_key(tmp_path: Path, text: str, key: str) -> None:
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    p = subprocess.run([sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0], p.stderr
