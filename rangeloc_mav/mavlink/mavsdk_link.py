@@ -21,14 +21,17 @@ What goes out goes through MAVSDK (`send` maps the service's messages):
   STATUSTEXT and other messages  -> mavlink_direct.send_message
   HEARTBEAT                      -> dropped: MAVSDK sends the companion's heartbeat itself
 
-MAVSDK re-sends the last setpoint at 20 Hz until told otherwise, which would keep a vehicle flying
-after the supervisor said stop. So the link watches `streaming()` (the supervisor's word) and the
-time since the service's last setpoint; when either says stop: if the vehicle is in OFFBOARD/GUIDED
-(last heartbeat) it calls offboard.stop() (MAVSDK stops sending, the vehicle is put in HOLD/LOITER);
-otherwise it commands nothing (the pilot or the GCS has the vehicle: a mode command would fight
-them) and MAVSDK stops by itself at the next heartbeat that shows another mode. close() destroys
-MAVSDK, which ends its stream: the vehicle's own offboard-loss failsafe takes over, as with the
-pymavlink backend.
+MAVSDK re-sends the last setpoint at 20 Hz (wall clock) until offboard.stop(), which would keep a
+vehicle flying after the supervisor said stop. Measured with 4.1 against the stub: after a pilot's
+mode change it kept re-sending for as long as the service ran. offboard.stop() is no way out: it
+always commands HOLD, which overrides a pilot who has just selected another mode. Since the bytes
+pass through us, the link gates them instead: a SET_POSITION_TARGET_LOCAL_NED frame from MAVSDK
+leaves only while `streaming()` (the supervisor's word) is true and the service's own streamer has
+sent a setpoint within `setpoint_timeout_s` (a dead-man); others are dropped and counted
+(`setpoints_gated`). Stopping is therefore silence, exactly as with the pymavlink backend: the
+vehicle's own offboard-loss failsafe (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT) takes over, no
+mode command is sent, and `resume_after_failsafe` means the same for both backends. close()
+destroys MAVSDK, which ends its stream for good.
 
 Errors (OffboardError, ActionError, MavlinkDirectError, timeouts, no system yet) are logged and
 counted in `stats.mavsdk_errors`, never raised into the service and never retried here: the
@@ -74,7 +77,7 @@ class MavsdkLinkStats(LinkStats):
     mavsdk_errors: Counter[str] = field(default_factory=Counter)  # "origin: RESULT" -> count
     mavsdk_commands: Counter[str] = field(default_factory=Counter)  # what went out through MAVSDK
     mavsdk_frames_out: int = 0  # frames MAVSDK handed us to send
-    offboard_stops: int = 0  # offboard.stop() calls (vehicle was in our mode when streaming ended)
+    setpoints_gated: int = 0  # MAVSDK's re-sent setpoints dropped because the stream is stopped
     connected: bool = False  # MAVSDK's view of the autopilot connection
 
     def as_dict(self) -> dict[str, Any]:
@@ -201,9 +204,16 @@ class MavsdkLink(MavlinkLink):
             loop.call_soon_threadsafe(self._send_mavsdk_frame, frame)
 
     def _send_mavsdk_frame(self, frame: bytes) -> None:
-        if not self._closed:
-            self._stats.mavsdk_frames_out += 1
-            self.send_frame(frame)  # counted, tlogged as LINK_SENT, raw
+        if self._closed:
+            return
+        self._stats.mavsdk_frames_out += 1
+        if _msg_id(frame) == mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED and not self._may_stream():
+            self._stats.setpoints_gated += 1  # MAVSDK re-sending after the supervisor said stop
+            return
+        self.send_frame(frame)  # counted, tlogged as LINK_SENT, raw
+
+    def _may_stream(self) -> bool:
+        return self._mavsdk_streaming and (self.streaming is None or self.streaming())
 
     def _tap(self, msg: Any, link: MavlinkLink) -> None:
         """Keep what the stop rule and the hold setpoint need, then hand the message to the service."""
@@ -361,23 +371,16 @@ class MavsdkLink(MavlinkLink):
                 self._stop_stream("no setpoint from the service")
 
     def _stop_stream(self, why: str) -> None:
+        """From now on MAVSDK's re-sent setpoints are dropped; no mode command (see the module doc)."""
         self._mavsdk_streaming = False
-        if not self._mode_ours:
-            # Not our mode: someone else has the vehicle. MAVSDK stops re-sending at the next
-            # heartbeat that shows it; any mode command here would fight them.
-            log.info("MAVSDK stream ends (%s); vehicle not in OFFBOARD/GUIDED: no command", why)
-            return
-        self._stats.offboard_stops += 1
-        log.warning("MAVSDK stream ends (%s): offboard.stop() (MAVSDK stops sending, vehicle to hold)", why)
-        assert self._offboard is not None
-        task = asyncio.create_task(self._offboard_stop())
-        self._tasks.append(task)
+        log.info("setpoint stream ends (%s; vehicle %sin OFFBOARD/GUIDED): MAVSDK's re-sends are dropped",
+                 why, "" if self._mode_ours else "not ")
 
-    async def _offboard_stop(self) -> None:
-        assert self._offboard is not None
-        try:  # not queued behind other commands: MAVSDK re-sends setpoints until stop() runs
-            await asyncio.wait_for(self._offboard.stop(), COMMAND_TIMEOUT_S)
-        except TimeoutError:
-            self._stats.mavsdk_errors["offboard.stop: no answer"] += 1
-        except MavsdkError as exc:  # e.g. TIMEOUT on a lost link: MAVSDK has stopped sending anyway
-            self._error("offboard.stop", exc)
+
+def _msg_id(frame: bytes) -> int:
+    """The message id of one MAVLink 1 or 2 frame (-1 when it is neither)."""
+    if len(frame) >= 10 and frame[0] == 0xFD:
+        return frame[7] | frame[8] << 8 | frame[9] << 16
+    if len(frame) >= 6 and frame[0] == 0xFE:
+        return frame[5]
+    return -1

@@ -1,0 +1,145 @@
+"""The service over MAVSDK (backend: mavsdk): the issue-6 end-to-end checks against the real stub.
+
+Each flight is `rangeloc_mav.service.demo.fly` (stub and service as two processes over UDP loopback,
+a pilot client on a second stub link) with `backend: mavsdk`; the demo's `finally` stops both
+processes (SIGTERM, then SIGKILL) and pytest-timeout bounds each test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from pymavlink import mavutil
+
+from rangeloc_mav.config import AppConfig, ConfigError, from_mapping
+from rangeloc_mav.mavlink import messages as mm
+from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
+from rangeloc_mav.service import demo
+
+pytest.importorskip("mavsdk.asyncio")
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "config" / "scenarios" / "paper.yaml"
+SPEEDUP = 8.0
+ERROR_BOUND_M = 3.0  # as the pymavlink e2e tests: final estimate vs truth after 25 s of guidance
+TURN_RATE = 1.0  # rad/s, the paper scenario's limit
+
+
+def fly(tmp: Path, autopilot: str, *, scenario: Path = PAPER, duration: float = 25.0) -> dict[str, Any]:
+    args = argparse.Namespace(
+        duration=duration, speedup=SPEEDUP, autopilot=autopilot, port=demo.free_udp_port(), out=str(tmp),
+        json=True, scenario=str(scenario), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True,
+        config_overrides={"backend": "mavsdk"},
+    )
+    result = demo.fly(args)
+    assert result["outcome"] == "flown", Path(result["service_log"]).read_text()[-3000:]
+    assert result["service_exit_code"] == 0, Path(result["service_log"]).read_text()[-3000:]
+    return result
+
+
+def summary(r: dict[str, Any]) -> dict[str, Any]:
+    return json.loads((Path(r["tlog"]).parent / "service-summary.json").read_text())
+
+
+def sent_with_vehicle_time(tlog: str) -> list[tuple[float, Any]]:
+    """Frames that left on the autopilot link, each with the vehicle time last heard before it."""
+    vt, out = 0.0, []
+    for rec in read_tlog(tlog):
+        if rec.link_number == LINK_AUTOPILOT and hasattr(rec.msg, "time_boot_ms"):
+            vt = max(vt, rec.msg.time_boot_ms / 1000.0)
+        elif rec.link_number == LINK_SENT:
+            out.append((vt, rec.msg))
+    return out
+
+
+# --- config -------------------------------------------------------------------------------------
+
+
+def test_backend_setting_is_validated() -> None:
+    assert from_mapping(AppConfig, {}).backend == "pymavlink"
+    assert from_mapping(AppConfig, {"backend": "mavsdk"}).backend == "mavsdk"
+    with pytest.raises(ConfigError) as exc:
+        from_mapping(AppConfig, {"backend": "grpc"})
+    assert exc.value.key == "backend"
+    with pytest.raises(ConfigError) as exc:  # MAVSDK cannot sign: refuse rather than fly unsigned
+        from_mapping(AppConfig, {"backend": "mavsdk", "signing": {"key_file": "/etc/key"}})
+    assert exc.value.key == "signing.key_file"
+
+
+def test_demo_has_backend_flag() -> None:
+    p = argparse.ArgumentParser()
+    demo.add_arguments(p)
+    assert p.parse_args([]).backend == "pymavlink"
+    assert p.parse_args(["--backend", "mavsdk"]).backend == "mavsdk"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--backend", "grpc"])
+
+
+# --- flights ------------------------------------------------------------------------------------
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) -> None:
+    r = fly(tmp_path, autopilot)
+    assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
+    assert "tracking" in r["states"]
+    assert r["ranges_accepted"] > 100
+    assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
+    s = summary(r)
+    link = s["links"]["autopilot"]
+    assert link["mavsdk_commands"]["set_velocity_ned"] == s["setpoints_sent"] > 100  # all through MAVSDK
+    assert s["handler_errors"] == 0
+    # tlog: raw frames both ways, read back with mavutil
+    counts = r["message_counts"]
+    for t in ("HEARTBEAT", "LOCAL_POSITION_NED", "DISTANCE_SENSOR", "SET_POSITION_TARGET_LOCAL_NED",
+              "DEBUG_FLOAT_ARRAY", "STATUSTEXT"):
+        assert counts.get(t, 0) > 0, t
+    sent = sent_with_vehicle_time(r["tlog"])
+    setpoints = [m for _, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert len(setpoints) >= s["setpoints_sent"]  # ours, plus MAVSDK's 20 Hz re-sends
+    assert {(m.type_mask, m.coordinate_frame) for m in setpoints} == {(mm.VELOCITY_YAW_TYPE_MASK, 1)}
+    assert {(m.get_srcSystem(), m.get_srcComponent()) for _, m in sent} == {(1, 191)}
+    # yaw: degrees into MAVSDK, radians on the wire, equal to what the law commanded
+    wire = [m.yaw for m in setpoints]
+    assert all(abs(y) <= math.pi + 1e-6 for y in wire)
+    cmds = [d for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg)) is not None]
+    flown = [d.yaw for d in cmds[-20:]]
+    assert flown and all(any(abs(math.remainder(y - w, 2 * math.pi)) < 1e-4 for w in wire) for y in flown)
+    conn = mavutil.mavlink_connection(r["tlog"])
+    try:
+        assert conn.recv_match(type="DISTANCE_SENSOR") is not None
+    finally:
+        conn.close()
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize(("autopilot", "mode"), [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_pilot_mode_change_stops_setpoints_and_no_reengage(autopilot: str, mode: str, tmp_path: Path) -> None:
+    fault_t = 22.0
+    data = yaml.safe_load(PAPER.read_text())
+    data["faults"] = [{"time": fault_t, "kind": "pilot_mode", "mode": mode}]
+    scenario = tmp_path / "scenario.yaml"
+    scenario.write_text(yaml.safe_dump(data))
+    r = fly(tmp_path, autopilot, scenario=scenario, duration=22.0)
+    sent = sent_with_vehicle_time(r["tlog"])
+    setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert setpoints and min(setpoints) < fault_t - 5  # it was commanding before
+    # MAVSDK's own re-sending included: nothing after the pilot's mode change (+0.5 s of vehicle time)
+    assert max(setpoints) <= fault_t + 0.5, f"setpoints until {max(setpoints):.2f} s, pilot at {fault_t} s"
+    mode_cmds = [m for _, m in sent if m.get_type() == "COMMAND_LONG"
+                 and m.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE]
+    assert mode_cmds == []  # neither offboard.start() nor offboard.stop(): the pilot has the vehicle
+    assert r["state"] == "standby"
+    assert any("pilot" in m.text for _, m in sent if m.get_type() == "STATUSTEXT")
+    assert summary(r)["links"]["autopilot"]["setpoints_gated"] > 0  # MAVSDK did try to go on
