@@ -35,7 +35,7 @@ def fly(tmp: Path, autopilot: str, *, scenario: Path = PAPER, duration: float = 
     args = argparse.Namespace(
         duration=duration, speedup=SPEEDUP, autopilot=autopilot, port=demo.free_udp_port(), out=str(tmp),
         json=True, scenario=str(scenario), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True,
-        config_overrides={"backend": "mavsdk"},
+        backend="mavsdk", config_overrides={},  # the demo flag under test (--backend mavsdk)
     )
     result = demo.fly(args)
     assert result["outcome"] == "flown", Path(result["service_log"]).read_text()[-3000:]
