@@ -176,6 +176,15 @@ def service_config(
     return cfg
 
 
+def _wait_ready(log_path: Path, p: subprocess.Popen[bytes], timeout: float = 30.0) -> None:
+    """Until the service logs that its link is open (imports take seconds on a small computer)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and p.poll() is None:
+        if b" ready: " in log_path.read_bytes():
+            return
+        time.sleep(0.05)
+
+
 def stop_process(p: subprocess.Popen[bytes], timeout: float = 3.0) -> float:
     """SIGTERM, wait, then SIGKILL; returns how long it took to exit."""
     t0 = time.monotonic()
@@ -289,16 +298,36 @@ async def _fly(args: argparse.Namespace, pilot: Pilot, gcs_port: int, service: s
 def run(args: argparse.Namespace) -> int:
     from rangeloc_sim.scenario import ScenarioError, load_scenario
 
-    out = Path(args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
     try:
         load_scenario(args.scenario)
     except ScenarioError as exc:
         print(f"rangeloc-mav demo: {exc}", file=sys.stderr)
         return 2
+    result = fly(args)
+    if not args.json:
+        result.pop("message_counts", None)
+    _print_human(result)
+    if args.json:
+        print(json.dumps(result, default=str))
+    ok = result["outcome"] == "flown" and result["service_exit_code"] == 0 and result["tlog"] is not None
+    return 0 if ok else 1
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out.get(k) or {}, v) if isinstance(v, dict) else v
+    return out
+
+
+def fly(args: argparse.Namespace) -> dict[str, Any]:
+    """One demo flight; returns the summary (tests call this with extra `config_overrides`)."""
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
     scenario = yaml.safe_load(Path(args.scenario).read_text()) or {}
     cfg = service_config(Path(args.config), scenario, args.port, args.speedup, out)
     cfg["backend"] = getattr(args, "backend", None) or cfg.get("backend", "pymavlink")
+    cfg = _merge(cfg, getattr(args, "config_overrides", None) or {})
     cfg_path = out / "service.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     for old in out.glob("*.tlog"):
@@ -312,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
         service = subprocess.Popen(
             [sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg_path),
              "--summary-json", str(summary_json)], stdout=slog, stderr=subprocess.STDOUT, env=env)
-        time.sleep(0.5)  # let it bind before the stub starts sending
+        _wait_ready(out / "service.log", service)  # the stub's first datagrams must find it listening
         stub = subprocess.Popen(
             [sys.executable, "-m", "rangeloc_sim.stub", "--scenario", str(args.scenario), "--autopilot",
              args.autopilot, "--connect", f"udpout:127.0.0.1:{args.port}", "--connect",
@@ -344,12 +373,9 @@ def run(args: argparse.Namespace) -> int:
     states = [s for s in result.get("states", []) if s != "stopped"]
     result["state"] = states[-1] if states else counters.get("state")
     result["plots"] = [] if args.no_plots else _plots(result.get("tlog"), out)
-    result.pop("message_counts", None) if not args.json else None
-    _print_human(result)
-    if args.json:
-        print(json.dumps(result, default=str))
-    ok = outcome == "flown" and service_code == 0 and result["tlog"] is not None
-    return 0 if ok else 1
+    result["truth"] = str(truth)
+    result["service_log"] = str(out / "service.log")
+    return result
 
 
 def _plots(tlog: str | None, out: Path) -> list[str]:
