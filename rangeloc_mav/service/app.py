@@ -138,12 +138,21 @@ class Service:
         self._stop = asyncio.Event()
         self._stop_reason = "stopped"
         self._tasks: list[asyncio.Task[None]] = []
+        self._vehicle_time: tuple[float, float] | None = None  # (time_boot_ms / 1000, monotonic)
 
     # --- clock --------------------------------------------------------------------------------
 
     def now(self) -> float:
-        """The service clock: s since start, at the vehicle's rate."""
-        return (time.monotonic() - self._t0) * self.config.time_scale
+        """The service clock, s. On a vehicle (time_scale 1): monotonic time since start. In SITL
+        (time_scale K != 1): the autopilot's last time_boot_ms plus K x the wall time since it, so
+        the clock follows a stub that falls behind its nominal speed-up under load (data would
+        otherwise look stale) and still advances when the link is silent (link loss is noticed)."""
+        wall = time.monotonic()
+        scale = self.config.time_scale
+        if scale == 1.0 or self._vehicle_time is None:
+            return (wall - self._t0) * scale
+        vt, at = self._vehicle_time
+        return vt + (wall - at) * scale
 
     def _wall(self, vehicle_s: float) -> float:
         return vehicle_s / self.config.time_scale
@@ -299,6 +308,11 @@ class Service:
                 log.exception("handler failed on %s (%d so far)", msg.get_type(), self.handler_errors)
 
     def _handle(self, msg: Any) -> None:
+        if self.config.time_scale != 1.0 and msg.get_srcSystem() == self.config.autopilot.system_id \
+                and msg.get_srcComponent() == self.config.autopilot.component_id:
+            ms = getattr(msg, "time_boot_ms", None)
+            if isinstance(ms, int):
+                self._vehicle_time = (ms / 1000.0, time.monotonic())
         ev = self.filter.classify(msg)
         now = self.now()
         if isinstance(ev, mm.RangeEvent):
