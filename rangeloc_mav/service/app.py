@@ -208,7 +208,11 @@ class Service:
     def _link_backend(self) -> tuple[Any, dict[str, Any]]:
         """The autopilot link class for config.backend and its extra arguments."""
         if self.config.backend != "mavsdk":
-            return MavlinkLink, {}
+            # A rebooted autopilot may come back from another UDP port (the stub, ArduPilot SITL,
+            # mavlink-router): once the locked peer has been silent for link_timeout (the link is lost
+            # by then anyway), a new autopilot heartbeat may take the link; a stray sender never can
+            # while the autopilot talks.
+            return MavlinkLink, {"relock_after_s": self.config.safety.link_timeout / self.config.time_scale}
         try:  # lazy: only this backend needs the mavsdk package
             from rangeloc_mav.mavlink.mavsdk_link import MavsdkLink
         except ImportError as exc:
@@ -289,6 +293,8 @@ class Service:
             "tlog": str(self.tlog.path) if self.tlog is not None and self.tlog.path else None,
             "tlog_dropped": self.tlog.dropped if self.tlog is not None else 0,
             "state_changes": len(self.supervisor.changes),
+            "estimator": {"reinitialisations": self.localiser.tracker.reinitialisations,
+                          "last_reinit_reason": self.localiser.tracker.last_reinit_reason},
         }
 
     def _log_stats(self) -> None:
