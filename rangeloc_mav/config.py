@@ -193,7 +193,11 @@ class EstimatorConfig:
     min_range: float = 0.0  # m, sensor limits (readings outside are not measurements)
     max_range: float = 1.0e4  # m
     max_predict_gap: float = 30.0  # s, a longer gap between ranges re-initialises
-    second_order: bool = False  # range curvature terms in the update (matter only while P is wide)
+    second_order: bool = True  # range curvature terms in the update and gate (matter only while P is wide)
+    iterations: int = 1  # Gauss-Newton passes of the range update (1 = EKF, > 1 = iterated EKF)
+    batch_window: float = 5.0  # s after a prior start during which all ranges are re-linearised (0 = off)
+    rejection_recovery: Literal["inflate", "restart"] = "inflate"  # first answer to a run of rejections
+    inflate_hold: float = 10.0  # s: a second run of rejections this soon after an inflation restarts
     init: InitConfig = field(default_factory=InitConfig)
 
     def __post_init__(self) -> None:
@@ -205,6 +209,12 @@ class EstimatorConfig:
         require(self.max_position_sigma > 0, "max_position_sigma", "must be > 0")
         require(0 <= self.min_range < self.max_range, "max_range", "must be > min_range >= 0")
         require(self.max_predict_gap > 0, "max_predict_gap", "must be > 0")
+        require(1 <= self.iterations <= 20, "iterations", "must be in 1..20")
+        require(self.rejection_recovery in ("inflate", "restart"), "rejection_recovery",
+                "must be inflate or restart")
+        require(self.inflate_hold >= 0 and math.isfinite(self.inflate_hold), "inflate_hold", "must be >= 0")
+        require(0 <= self.batch_window <= 30 and math.isfinite(self.batch_window), "batch_window",
+                "must be in [0, 30] s")
 
 
 @dataclass(frozen=True)

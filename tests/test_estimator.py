@@ -184,7 +184,11 @@ def test_time_backwards_and_long_gap_reinitialise() -> None:
 
 
 def test_consecutive_rejections_reinitialise() -> None:
-    tr = _started_tracker()
+    """rejection_recovery=restart: a run of rejections restarts from a ring at once."""
+    cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0,
+                       rejection_recovery="restart")
+    tr = TargetTracker(cfg)
+    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
     n = tr.config.max_consecutive_rejections
     for k in range(1, n):
         u = tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0))  # 100 m off: gated
@@ -192,6 +196,29 @@ def test_consecutive_rejections_reinitialise() -> None:
     u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0))
     assert u.accepted and u.reinitialised and tr.last_reinit_reason == "too many consecutive rejections"
     assert tr.rejections_by_reason == {GATE_REASON: n - 1} and tr.mode == "ring"
+
+
+def test_consecutive_rejections_inflate_first_then_restart() -> None:
+    """Default: the first run of rejections keeps the EKF's state and widens its covariance to fit
+    the range; a second run within inflate_hold restarts from a ring."""
+    tr = _started_tracker()
+    n = tr.config.max_consecutive_rejections
+    f = tr.filter
+    for k in range(1, n):
+        assert not tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0)).accepted
+    u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0))
+    assert u.accepted and u.reinitialised and tr.mode == "ekf" and tr.filter is f
+    assert tr.last_reinit_reason == "too many consecutive rejections (covariance inflated)"
+    assert u.estimate.position_sigma_m > 50.0  # widened to the 100 m disagreement
+    # make the filter confident again, then let the ranges disagree by 100 m once more: a second
+    # run of rejections within inflate_hold gives up on the filter and restarts from a ring
+    tr.filter.kf.P = np.diag([0.25, 0.25, 0.01, 0.01])
+    z = math.hypot(tr.filter.x[0] - 40.0, tr.filter.x[1]) + 100.0
+    t0 = 0.1 * n
+    for k in range(1, n + 1):
+        u = tr.process(RangeMeasurement(t0 + 0.1 * k, z), (40.0, 0.0))
+    assert u.reinitialised and tr.mode == "ring" and tr.last_reinit_reason == "too many consecutive rejections"
+    assert tr.reinitialisations == 2
 
 
 def test_nan_in_filter_reinitialises() -> None:

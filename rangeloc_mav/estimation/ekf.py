@@ -77,10 +77,11 @@ def predict_state(x: np.ndarray, p: np.ndarray, q: float, dt: float) -> tuple[np
 class RangeEKF:
     """One EKF on one target hypothesis. `time_s` is the time the state refers to."""
 
-    __slots__ = ("kf", "q", "second_order", "time_s")
+    __slots__ = ("_health", "iterations", "kf", "q", "second_order", "time_s")
 
     def __init__(
-        self, x0: np.ndarray, p0: np.ndarray, time_s: float, q: float, second_order: bool = False
+        self, x0: np.ndarray, p0: np.ndarray, time_s: float, q: float, second_order: bool = False,
+        iterations: int = 1,
     ) -> None:
         x0 = np.asarray(x0, dtype=float).reshape(4)
         p0 = np.asarray(p0, dtype=float).reshape(4, 4)
@@ -90,7 +91,11 @@ class RangeEKF:
         self.kf.P = 0.5 * (p0 + p0.T)
         self.q = float(q)
         self.second_order = bool(second_order)
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        self.iterations = int(iterations)
         self.time_s = float(time_s)
+        self._health: tuple[np.ndarray, np.ndarray, float, str | None] | None = None
 
     # --- views ------------------------------------------------------------------------------
 
@@ -103,7 +108,7 @@ class RangeEKF:
         return self.kf.P
 
     def copy(self) -> RangeEKF:
-        return RangeEKF(self.kf.x, self.kf.P, self.time_s, self.q, self.second_order)
+        return RangeEKF(self.kf.x, self.kf.P, self.time_s, self.q, self.second_order, self.iterations)
 
     def predicted(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
         """State and covariance at time_s (>= self.time_s) without changing the filter."""
@@ -146,32 +151,42 @@ class RangeEKF:
     def update(
         self, z: float, sigma: float, observer: tuple[float, float], gate: float = math.inf
     ) -> tuple[bool, float, float]:
-        """Eqs. (5)-(12). Returns (accepted, NIS, log-likelihood); a gated range leaves x, P unchanged."""
+        """Eqs. (5)-(12), iterated (13)-(16) when `iterations` > 1, second-order (6')-(7') when
+        `second_order`. Returns (accepted, NIS, log-likelihood) of the range at the predicted state;
+        a gated range leaves x, P unchanged."""
         kf = self.kf
         x, p = kf.x, kf.P
-        dn, de = x[0] - observer[0], x[1] - observer[1]
+        on, oe = observer
+        dn, de = x[0] - on, x[1] - oe
         hr = math.hypot(dn, de)  # (5)
         if hr < 1e-9:
             return False, math.inf, -math.inf
-        hrow = np.array([dn / hr, de / hr, 0.0, 0.0])  # H, (5)
-        pht = p @ hrow  # P- H^T
         r = sigma * sigma
-        s = float(hrow @ pht) + r  # (7)
-        y = z - hr  # (6)
-        if self.second_order:
-            hn, he = hrow[0], hrow[1]
-            vt = he * he * p[0, 0] - 2.0 * hn * he * p[0, 1] + hn * hn * p[1, 1]  # t^T P t
-            y -= 0.5 * vt / hr  # (6')
-            s += 0.5 * (vt / hr) ** 2  # (7')
+        y, s, _, _ = self._linearised(z, r, dn, de, hr, p)  # (6)-(7) or (6')-(7') at x-
         nis = y * y / s  # (8)
         loglik = -0.5 * (nis + _LN_2PI + math.log(s))  # (12)
         if not nis <= gate:  # also catches NaN
             return False, nis, loglik
-        k = pht / s  # (9)
-        kf.x = x + k * y  # (10)
+        # Gauss-Newton on the range (13)-(15); one pass is the EKF's (9)-(10)
+        xi = x
+        for _ in range(self.iterations):
+            dn, de = xi[0] - on, xi[1] - oe
+            hi = math.hypot(dn, de)  # (13) h(x_i)
+            if hi < 1e-9:  # the iterate reached the observer: keep the last step
+                break
+            yi, si, hrow, ri = self._linearised(z, r, dn, de, hi, p)  # at x_i, with P-
+            yi -= float(hrow @ (x - xi))  # (14) y_i = z - h(x_i) - H_i (x- - x_i)
+            pht = p @ hrow
+            k = pht / si  # (9) K_i = P- H_i^T / S_i
+            xn = x + k * yi  # (15) x_{i+1} = x- + K_i y_i
+            step = abs(xn[0] - xi[0]) + abs(xn[1] - xi[1])
+            xi = xn
+            if step < 1e-4 * (1.0 + sigma):  # converged (well below the range noise)
+                break
+        kf.x = xi  # (10)
         ikh = np.eye(4) - np.outer(k, hrow)
-        # (11) Joseph form; with (7') the "R" of the Joseph term is S - H P- H^T
-        kf.P = ikh @ p @ ikh.T + (s - float(hrow @ pht)) * np.outer(k, k)
+        # (11)/(16) Joseph form with the last K_i, H_i; with (7') its "R" is S_i - H_i P- H_i^T
+        kf.P = ikh @ p @ ikh.T + ri * np.outer(k, k)
         kf.y = y
         kf.S = s
         kf.SI = 1.0 / s
@@ -180,22 +195,50 @@ class RangeEKF:
         kf.P_post = kf.P
         return True, nis, loglik
 
+    def _linearised(
+        self, z: float, r: float, dn: float, de: float, h: float, p: np.ndarray
+    ) -> tuple[float, float, np.ndarray, float]:
+        """(y, S, H, R_eff) of Eqs. (5)-(7) (or (6')-(7')) linearised at a point dn, de from the observer."""
+        hn, he = dn / h, de / h
+        hrow = np.array([hn, he, 0.0, 0.0])  # H, (5)
+        y = z - h  # (6)
+        if self.second_order:
+            vt = he * he * p[0, 0] - 2.0 * hn * he * p[0, 1] + hn * hn * p[1, 1]  # t^T P t, t = (-he, hn)
+            y -= 0.5 * vt / h  # (6') bias 1/2 tr(Hess P)
+            r += 0.5 * (vt / h) ** 2  # (7') 1/2 tr(Hess P Hess P), added like noise
+        s = hn * hn * p[0, 0] + 2.0 * hn * he * p[0, 1] + he * he * p[1, 1] + r  # (7)
+        return y, s, hrow, r
+
     # --- health -----------------------------------------------------------------------------
 
     def health(self, max_position_sigma: float) -> str | None:
-        """None when healthy, else the reason: NaN/inf, not SPD, collapsed or exploded covariance."""
+        """None when healthy, else the reason: NaN/inf, not SPD, collapsed or exploded covariance.
+
+        Cached per (x, P) object: the tracker asks twice per step (after the update and for the
+        estimate), and the SPD test is the costly part. predict/update assign new arrays, so a new
+        state is always checked; code that edits kf.x or kf.P in place must assign a new array.
+        """
         x, p = self.kf.x, self.kf.P
-        if not (np.isfinite(x).all() and np.isfinite(p).all()):
-            return "state or covariance not finite"
-        if abs(p - p.T).max() > 1e-9 * (1.0 + abs(p).max()):
-            return "covariance not symmetric"
-        try:
-            np.linalg.cholesky(p)
-        except np.linalg.LinAlgError:
-            return "covariance not positive definite"
-        var = p[0, 0] + p[1, 1]
-        if min(p[0, 0], p[1, 1]) < _MIN_POSITION_VARIANCE:
-            return "covariance collapsed"
-        if var > max_position_sigma**2:
-            return "covariance exploded"
-        return None
+        c = self._health
+        if c is not None and c[0] is x and c[1] is p and c[2] == max_position_sigma:
+            return c[3]
+        reason = _health(x, p, max_position_sigma)
+        self._health = (x, p, max_position_sigma, reason)
+        return reason
+
+
+def _health(x: np.ndarray, p: np.ndarray, max_position_sigma: float) -> str | None:
+    if not (np.isfinite(x).all() and np.isfinite(p).all()):
+        return "state or covariance not finite"
+    if abs(p - p.T).max() > 1e-9 * (1.0 + abs(p).max()):
+        return "covariance not symmetric"
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        return "covariance not positive definite"
+    var = p[0, 0] + p[1, 1]
+    if min(p[0, 0], p[1, 1]) < _MIN_POSITION_VARIANCE:
+        return "covariance collapsed"
+    if var > max_position_sigma**2:
+        return "covariance exploded"
+    return None

@@ -32,13 +32,15 @@ from rangeloc_mav.config import EstimatorConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF
 
 
-def prior_filter(init: InitConfig, time_s: float, q: float, second_order: bool = False) -> RangeEKF:
+def prior_filter(
+    init: InitConfig, time_s: float, q: float, second_order: bool = False, iterations: int = 1
+) -> RangeEKF:
     """One EKF from the configured prior. Raises ValueError when init.position is None."""
     if init.position is None:
         raise ValueError("init.position is required for the prior initialisation")
     x0 = np.array([init.position[0], init.position[1], init.velocity[0], init.velocity[1]], dtype=float)
     p0 = np.diag([init.position_sigma**2] * 2 + [init.velocity_sigma**2] * 2)
-    return RangeEKF(x0, p0, time_s, q, second_order)
+    return RangeEKF(x0, p0, time_s, q, second_order, iterations)
 
 
 class PathSpread:
@@ -118,7 +120,10 @@ class RingBank:
             p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
             p0[2, 2] = p0[3, 3] = sigma_v**2
             x0 = np.array([observer[0] + range_m * u[0], observer[1] + range_m * u[1], 0.0, 0.0])
-            self.filters.append(RangeEKF(x0, p0, time_s, config.q, config.second_order))
+            # plain first-order hypotheses: the bank's spread, not a curvature term, covers the ring
+            # (with the second-order terms the weights separate the hypotheses more slowly)
+            self.filters.append(RangeEKF(x0, p0, time_s, config.q, False, config.iterations))
+        self._second_order = config.second_order
         self.logw = np.full(n, -math.log(n))
         self.time_s = float(time_s)
         self.path = PathSpread(observer)
@@ -185,7 +190,9 @@ class RingBank:
             return None
         if self._near_best_mass() < self._collapse:
             return None
-        return self.best()
+        best = self.best()
+        best.second_order = self._second_order  # the single filter runs as configured
+        return best
 
     def estimate(self, time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(x, P): the best hypothesis, and the mixture's covariance about it (includes the spread

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig
+from rangeloc_mav.estimation.batch import StartBatch
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.initiator import RingBank, prior_filter
@@ -67,6 +68,8 @@ class TargetTracker:
         """Forget the target and zero the counters."""
         self._ekf: RangeEKF | None = None
         self._bank: RingBank | None = None
+        self._batch: StartBatch | None = None
+        self._inflated_at = -math.inf
         self._consecutive_rejections = 0
         self.accepted = 0
         self.rejected = 0
@@ -166,11 +169,15 @@ class TargetTracker:
             assert self._ekf is not None
             self._ekf.predict(m.time_s)
             ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            if ok and self._batch is not None:
+                self._refine(m, sigma, obs)
             health = self._ekf.health(cfg.max_position_sigma) if ok else None
         if not ok and math.isnan(nis):  # NaN in the filter, not an outlier
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
         if not ok:
             if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
+                if self._can_inflate(m.time_s):
+                    return self._inflate(m, obs, sigma)
                 return self._start(m, obs, sigma, cfg.init.reinit_mode, "too many consecutive rejections")
             return self._reject(Rejection(m.time_s, GATE_REASON, m.range_m, nis), count_toward_reinit=True)
         if health is not None:
@@ -183,6 +190,52 @@ class TargetTracker:
                 self._ekf, self._bank = single, None
         self.accepted += 1
         return TrackerUpdate(True, None, self._estimate(None), False)
+
+    def _can_inflate(self, time_s: float) -> bool:
+        cfg = self.config
+        return (cfg.rejection_recovery == "inflate" and self._ekf is not None
+                and time_s - self._inflated_at > cfg.inflate_hold)
+
+    def _inflate(self, m: RangeMeasurement, obs: tuple[float, float], sigma: float) -> TrackerUpdate:
+        """A run of rejections from a single EKF: the target manoeuvred, or the sensor sends a burst
+        of outliers, or the filter is wrong. Keep the state (it was right a moment ago; a ring
+        restart throws that away) and widen the covariance so that the current range fits:
+            P <- P + diag(d^2, d^2, sv^2, sv^2),  d = |z - h(x-)|,  sv = init.velocity_sigma
+        then update with this range. If the ranges still disagree within `inflate_hold` seconds, the
+        next run of rejections restarts with `init.reinit_mode`."""
+        ekf = self._ekf
+        assert ekf is not None
+        self.reinitialisations += 1
+        self.last_reinit_reason = "too many consecutive rejections (covariance inflated)"
+        log.debug("inflating the covariance at t=%.3f after %d rejections", m.time_s,
+                  self._consecutive_rejections + 1)
+        self._inflated_at = m.time_s
+        self._consecutive_rejections = 0
+        self._batch = None
+        x, p = ekf.x, ekf.P
+        d = abs(m.range_m - math.hypot(x[0] - obs[0], x[1] - obs[1]))
+        sv = self.config.init.velocity_sigma
+        ekf.kf.P = p + np.diag([d * d, d * d, sv * sv, sv * sv])
+        ok, _nis, _ = ekf.update(m.range_m, sigma, obs)  # ungated: the covariance was sized for it
+        if not ok:
+            return self._start(m, obs, sigma, self.config.init.reinit_mode, "too many consecutive rejections")
+        self.accepted += 1
+        return TrackerUpdate(True, None, self._estimate(None), True)
+
+    def _refine(self, m: RangeMeasurement, sigma: float, obs: tuple[float, float]) -> None:
+        """Within the start window: replace the EKF's (x, P) by the batch MAP over the prior and
+        every accepted range (estimation/batch.py); after it, drop the batch for good."""
+        batch, ekf = self._batch, self._ekf
+        assert batch is not None and ekf is not None
+        if m.time_s - batch.t0 > self.config.batch_window:
+            self._batch = None
+            return
+        batch.add(m.time_s, m.range_m, sigma, obs)
+        sol = batch.solve(self.config.q, m.time_s)
+        if sol is None:  # degenerate geometry: keep the EKF's own update
+            self._batch = None
+            return
+        ekf.kf.x, ekf.kf.P = sol
 
     def _reject(self, rejection: Rejection, count_toward_reinit: bool) -> TrackerUpdate:
         self.rejected += 1
@@ -203,10 +256,15 @@ class TargetTracker:
             self.last_reinit_reason = reinit_reason
             log.debug("re-initialising at t=%.3f: %s", m.time_s, reinit_reason)
         self._consecutive_rejections = 0
+        self._batch = None
         if mode == "prior" and cfg.init.position is not None:
             self._bank = None
-            self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order)
+            self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order, cfg.iterations)
+            if cfg.batch_window > 0.0:
+                self._batch = StartBatch(self._ekf.x, self._ekf.P, m.time_s)
             ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            if ok and self._batch is not None:
+                self._refine(m, sigma, obs)
             if not ok:
                 self._consecutive_rejections = 1
                 rej = Rejection(m.time_s, GATE_REASON, m.range_m, nis)

@@ -1,0 +1,105 @@
+"""Batch re-linearisation of the start: Gauss-Newton MAP over the prior and every range so far.
+
+A recursive EKF linearises each range once, at the estimate it has at that moment. At the start
+the estimate is poor (a 10 m prior at 50 m is a 20 m arc of the range ring), so the first ranges
+are linearised far from the truth and the errors of those early linearisations stay in the state
+(with a small q they are never forgotten). The cure is to re-linearise them at the current best
+estimate: for the first `batch_window` seconds after a prior start, the tracker keeps the accepted
+ranges and, after each EKF update, replaces the EKF's state and covariance with the maximum a
+posteriori estimate of the target's state at the window's start given the prior and all those
+ranges, found by Gauss-Newton (Bar-Shalom, Li & Kirubarajan 2001, sec. 3.4; the batch counterpart
+of the iterated EKF):
+
+    (B1) p_k(x) = p + (t_k - t0) v                      x = [p, v] at t0 (CV, no process noise)
+    (B2) h_k(x) = |p_k(x) - o_k|,  J_k = dh_k/dx = [u_k^T, (t_k - t0) u_k^T],  u_k = (p_k - o_k)/h_k
+    (B3) cost(x) = (x - x0)^T P0^-1 (x - x0) + sum_k (z_k - h_k(x))^2 / sigma_k^2
+    (B4) A = P0^-1 + sum_k J_k^T J_k / sigma_k^2          (Gauss-Newton Hessian / 2)
+    (B5) b = P0^-1 (x0 - x) + sum_k J_k^T (z_k - h_k(x)) / sigma_k^2
+    (B6) x <- x + A^-1 b                                 (halved while the cost grows)
+    (B7) P(t0) = A^-1;  at t: x(t) = F x,  P(t) = F A^-1 F^T + Q(q, t - t0)
+
+Within the window the model has no process noise (B1); (B7) adds the process noise of the
+window's length, so the hand-over to the EKF (q > 0) is not overconfident. The window is short
+(seconds), so its cost is bounded: at most window x rate ranges, vectorised.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rangeloc_mav.estimation.ekf import predict_state
+
+
+class StartBatch:
+    """The prior at t0 and the ranges accepted since; `solve` gives the MAP state at a time."""
+
+    __slots__ = ("_info0", "_o", "_t", "_w", "_z", "p0", "t0", "x0", "xmap")
+
+    MAX_ITERATIONS = 5
+
+    def __init__(self, x0: np.ndarray, p0: np.ndarray, t0: float) -> None:
+        self.x0 = np.asarray(x0, dtype=float).copy()
+        self.p0 = np.asarray(p0, dtype=float).copy()
+        self._info0 = np.linalg.inv(self.p0)  # P0^-1 of (B3)
+        self.t0 = float(t0)
+        self.xmap = self.x0.copy()  # the last solution, at t0: the next solve starts here
+        self._t: list[float] = []
+        self._o: list[tuple[float, float]] = []
+        self._z: list[float] = []
+        self._w: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self._z)
+
+    def add(self, time_s: float, z: float, sigma: float, observer: tuple[float, float]) -> None:
+        self._t.append(time_s - self.t0)
+        self._o.append(observer)
+        self._z.append(z)
+        self._w.append(1.0 / (sigma * sigma))
+
+    def _residuals(self, x: np.ndarray, dt: np.ndarray, o: np.ndarray, z: np.ndarray,
+                   w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        d = x[:2] + dt[:, None] * x[2:] - o  # (B1) p_k - o_k
+        h = np.hypot(d[:, 0], d[:, 1])  # (B2)
+        res = z - h
+        dx0 = x - self.x0
+        cost = float(dx0 @ self._info0 @ dx0 + (w * res * res).sum())  # (B3)
+        return cost, d, h, res
+
+    def solve(self, q: float, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(x, P) at time_s by (B4)-(B7), or None when the geometry is degenerate."""
+        dt, z, w = np.array(self._t), np.array(self._z), np.array(self._w)
+        o = np.array(self._o)
+        x = self.xmap.copy()
+        cost, d, h, res = self._residuals(x, dt, o, z, w)
+        for _ in range(self.MAX_ITERATIONS):
+            if (h < 1e-9).any():
+                return None
+            u = d / h[:, None]
+            jac = np.hstack([u, dt[:, None] * u])  # (B2) J_k, one row per range
+            a = self._info0 + (jac.T * w) @ jac  # (B4)
+            b = self._info0 @ (self.x0 - x) + jac.T @ (w * res)  # (B5)
+            step = np.linalg.solve(a, b)  # (B6)
+            for _halving in range(4):
+                xn = x + step
+                cn, dn, hn, rn = self._residuals(xn, dt, o, z, w)
+                if cn <= cost:
+                    break
+                step = 0.5 * step
+            else:
+                break  # no descent along the Gauss-Newton direction: x is (numerically) the MAP
+            x, cost, d, h, res = xn, cn, dn, hn, rn
+            if abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) + abs(step[3]) < 1e-4:
+                break
+        if (h < 1e-9).any():
+            return None
+        u = d / h[:, None]
+        jac = np.hstack([u, dt[:, None] * u])
+        a = self._info0 + (jac.T * w) @ jac  # (B4) at the solution
+        p = np.linalg.inv(a)  # (B7) P(t0)
+        if not (np.isfinite(x).all() and np.isfinite(p).all()) or not math.isfinite(cost):
+            return None
+        self.xmap = x
+        return predict_state(x, 0.5 * (p + p.T), q, max(0.0, time_s - self.t0))  # (B7)
