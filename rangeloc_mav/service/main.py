@@ -44,9 +44,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_config(config: AppConfig, *, summary_json: str | None = None, duration: float | None = None) -> int:
-    from rangeloc_mav.mavlink.codec import SigningKeyError
+    from rangeloc_mav.mavlink.codec import SigningKeyError, load_signing_key
     from rangeloc_mav.mavlink.transport import LinkError
     from rangeloc_mav.service.app import Service
+
+    if config.signing.key_file is not None:
+        # Refuse before anything is opened or logged (no tlog, no sockets): one line, exit 2.
+        try:
+            load_signing_key(config.signing.key_file)
+        except SigningKeyError as exc:
+            print(f"rangeloc-mav: signing.key_file: {exc}", file=sys.stderr)
+            return 2
 
     async def main() -> int:
         service = Service(config)
