@@ -15,6 +15,8 @@ range_source:                    # which DISTANCE_SENSOR carries the target rang
   system_id: null                # null = the autopilot's system id
   component_id: 158
   sensor_id: 7
+  use_covariance: true           # noise from DISTANCE_SENSOR.covariance; false = always estimator.sigma_r
+                                 # (set false for radios that put something else there, e.g. 100 or 1 cm^2)
 
 autopilot:
   system_id: 1                   # only this system's component-1 heartbeats are the vehicle's (not the GCS's)

@@ -292,6 +292,9 @@ class RangeSourceConfig:
     system_id: int | None = None  # None: the autopilot's system id
     component_id: int = 158  # the ranging radio's component id
     sensor_id: int = 7  # DISTANCE_SENSOR.id
+    # Real radios often fill DISTANCE_SENSOR.covariance with something that is not their noise
+    # (the recorded radio: 100 or 1 cm^2 for a 1 m sigma).
+    use_covariance: bool = True  # range noise from DISTANCE_SENSOR.covariance; false: estimator.sigma_r
 
     def __post_init__(self) -> None:
         _check_id(self.system_id, "system_id")

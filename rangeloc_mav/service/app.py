@@ -29,6 +29,7 @@ from typing import Any, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.config import AppConfig
+from rangeloc_mav.guidance.information import FisherAccumulator
 from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import MavCodec
@@ -116,6 +117,7 @@ class Service:
                                         config.range_source.sensor_id),
             own_system=config.own_system_id,
             own_component=config.identity.component_id,
+            use_covariance=config.range_source.use_covariance,
         )
         self.streamer = SetpointStreamer(
             self._send_setpoint, g.setpoint_rate,
@@ -132,6 +134,10 @@ class Service:
         self.handler_errors = 0
         self.commands_sent: Counter[str] = Counter()
         self.max_abs_turn_rate = 0.0
+        # det FIM of the accepted ranges (Eq. 4, LOS from the estimate to the observer at each
+        # range), for the RL_CMD records: three floats per range, outside the law's hot path.
+        self.fim = FisherAccumulator()
+        self._ready_sent = False  # READY=1 goes out with the first autopilot heartbeat
         self._last_cmd: tuple[float, float] | None = None  # (time_s, heading) of the last command
         self._last_position_rx: float | None = None
         self._rates_requested_at: float | None = None
@@ -190,7 +196,8 @@ class Service:
             await self.link.open()
             if self.range_link is not None:
                 await self.range_link.open()
-            self.notifier.ready(f"state {self.supervisor.state}")
+            # READY=1 waits for the autopilot's first heartbeat (_on_status): until then the
+            # watchdog task extends the start timeout (docs/service.md).
             log.info("ready: %s, own ids %d/%d, waiting for autopilot system %d (%s)", cfg.link.url,
                      *own, cfg.autopilot.system_id, cfg.autopilot.flavour)
             self._record_state(self.supervisor.state, self.supervisor.reason)
@@ -362,6 +369,10 @@ class Service:
         self._apply(self.supervisor.heartbeat(
             now, flavour=status.flavour, mode_ours=mm.is_offboard_mode(status), armed=status.armed,
             mode_name=status.mode_name))
+        if not self._ready_sent:  # config loaded, link open, the autopilot heard: the link is up
+            self._ready_sent = True
+            self.notifier.ready(self._status_line())
+            log.info("autopilot link up: READY")
 
     def _position_missing(self, now: float) -> bool:
         return self._last_position_rx is None or now - self._last_position_rx > 2.0
@@ -391,6 +402,8 @@ class Service:
         up = result.update
         if up.accepted:
             self.ranges_accepted += 1
+            if up.estimate is not None:
+                self._add_fim(own.position, up.estimate.position, m.sigma_m)
         elif up.rejection is not None:
             self.ranges_rejected[up.rejection.reason] += 1
         est = up.estimate
@@ -421,7 +434,14 @@ class Service:
             turn_limited=d.turn_limited, range_m=range_m, vn=velocity[0], ve=velocity[1],
             yaw=cmd.yaw, observer_north=pose.north, observer_east=pose.east, observer_down=pose.down,
             state_code=STATE_CODES[self.supervisor.state],
+            det_fim=self.fim.det if self.fim.count >= 2 else math.nan,
         ))
+
+    def _add_fim(self, observer: tuple[float, float], target: Any, sigma_m: float | None) -> None:
+        rel = (observer[0] - float(target[0]), observer[1] - float(target[1]))
+        sigma = self.config.estimator.sigma_r if sigma_m is None else sigma_m
+        if rel != (0.0, 0.0) and all(map(math.isfinite, rel)) and math.isfinite(sigma) and sigma > 0:
+            self.fim.add(rel, sigma)
 
     # --- send ---------------------------------------------------------------------------------
 
