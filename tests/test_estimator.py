@@ -217,8 +217,28 @@ def test_consecutive_rejections_inflate_first_then_restart() -> None:
     t0 = 0.1 * n
     for k in range(1, n + 1):
         u = tr.process(RangeMeasurement(t0 + 0.1 * k, z), (40.0, 0.0))
-    assert u.reinitialised and tr.mode == "ring" and tr.last_reinit_reason == "too many consecutive rejections"
+    assert u.reinitialised and tr.mode == "ring"
+    assert tr.last_reinit_reason == "too many consecutive rejections"
     assert tr.reinitialisations == 2
+
+
+@pytest.mark.parametrize(("window", "limit"), [(5.0, 0.05), (0.0, None)])
+def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | None) -> None:
+    """Noise-free ranges from a 40 m circle, prior 10 m off with sigma 10 m at a 50 m range: the batch
+    start (MAP over prior + all ranges) lands on the truth; the recursive EKF alone keeps the error
+    of its first, badly placed linearisations (measured 0.18 m at 3 s against 0.03 m)."""
+    tgt = np.array([5.0, -3.0])
+    cfg = prior_config((tgt[0] + 8.0, tgt[1] - 6.0), 10.0, (0.0, 0.0), 0.5, q=1e-6, batch_window=window)
+    tr = TargetTracker(cfg)
+    for k in range(31):
+        t = k * DT
+        c = (40.0 * math.cos(0.5 * t), 40.0 * math.sin(0.5 * t))
+        e = tr.process(RangeMeasurement(t, math.hypot(c[0] - tgt[0], c[1] - tgt[1]), 0.1), c).estimate
+    err = math.hypot(e.position[0] - tgt[0], e.position[1] - tgt[1])
+    if limit is None:
+        assert err > 0.1  # the baseline really is worse: the test above can fail
+    else:
+        assert err < limit
 
 
 def test_nan_in_filter_reinitialises() -> None:
@@ -309,8 +329,8 @@ def test_nees_moving_target_mean_close_to_dof() -> None:
     assert 3.5 <= float(nees[:, 50:].mean()) <= 5.0
 
 
-@pytest.mark.xfail(strict=True, reason="measured 78% of steps inside (mean NEES 4.3-4.9 at 10-40 s): "
-                   "the plain EKF is ~10-20% overconfident on a moving target")
+@pytest.mark.xfail(strict=True, reason="measured 88% of steps inside (78% before the second-order update and "
+                   "the batch start; mean NEES 4.2, 4.4-4.6 at 5-15 s): still ~10% overconfident early")
 def test_nees_consistency_moving() -> None:
     nees = _nees_runs(True, 100, 300)
     inside = _fraction_inside(nees, 50)
@@ -381,8 +401,9 @@ def test_ring_init_converges_from_paper_geometry() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured ~50/100: the one-step law drifts away from far targets "
-                   "(final ranges 150-400 m), so the geometry limits the error to its sigma of 3-10 m")
+@pytest.mark.xfail(strict=True, reason="measured 59/100 (about 50 before the estimator changes): the one-step"
+                   " law drifts away from far targets (final ranges 150-400 m), so the geometry limits the "
+                   "error to its sigma of 3-10 m; the band strategy (not on main yet) is meant to fly this")
 def test_ring_init_converges_target_anywhere_50_200m() -> None:
     ok = [_converged_within(_ring_run(4000 + i, True, 30.0)) for i in range(100)]
     assert sum(ok) >= 90, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 30 s"

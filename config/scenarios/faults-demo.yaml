@@ -27,5 +27,5 @@ faults:
   - {time: 90, kind: pilot_mode, mode: POSCTL}
 estimator:
   q: 0.05
-  init: {mode: ring}
+  init: {mode: ring, ring_velocity_sigma: 3.0}  # the target moves at 2-3 m/s; 10 m/s hypotheses outrun an 8 m/s vehicle
 guidance: {speed: 8, max_turn_rate: 0.5, period: 0.1}
