@@ -7,8 +7,10 @@ paired with the position interpolated to its own time_boot_ms by a PoseHistory h
 had arrived by then, as the service does. A TargetTracker runs over that stream.
 
 The result is compared with the service's own logged estimates (RL_EST records, link 2) when
-the tlog has them, and with a truth CSV (fixture format: t, vn, ve, tn, te, mode; t = seconds
-since the first ranging DISTANCE_SENSOR) when one is given.
+the tlog has them, and with a truth file when one is given: the fixtures' CSV (t, vn, ve, tn, te,
+mode; t = seconds since the first ranging DISTANCE_SENSOR) or the SITL stub's `--truth` file (CSV
+or JSON lines: t, north, east, ..., target_north, target_east; t = the stub's vehicle time since
+its start, which is the autopilot boot clock of the tlog, time_boot_ms / 1000).
 """
 
 from __future__ import annotations
@@ -74,10 +76,11 @@ class Setpoint:
 
 @dataclass(frozen=True, slots=True)
 class TruthSample:
-    t: float  # s since the first ranging DISTANCE_SENSOR
+    t: float  # s since the first ranging DISTANCE_SENSOR; the autopilot's boot clock when boot_clock
     vehicle: tuple[float, float]
     target: tuple[float, float]
     mode: int
+    boot_clock: bool = False  # t is time_boot_ms / 1000 (the SITL stub's truth file)
 
 
 @dataclass
@@ -196,11 +199,46 @@ def _finite_or_none(x: float) -> float | None:
 # --- truth ------------------------------------------------------------------------------------
 
 
+_STUB_TRUTH = frozenset({"t", "north", "east", "target_north", "target_east"})
+
+
+def _stub_truth(rows: Any, path: str | os.PathLike[str], first_line: int) -> list[TruthSample]:
+    """The SITL stub's --truth rows (dicts, CSV strings or JSON values); t on the boot clock."""
+    out: list[TruthSample] = []
+    for line, row in enumerate(rows, start=first_line):
+        try:
+            mode = row.get("custom_mode")
+            out.append(TruthSample(
+                float(row["t"]), (float(row["north"]), float(row["east"])),
+                (float(row["target_north"]), float(row["target_east"])),
+                int(float(mode)) if mode not in (None, "") else -1, boot_clock=True,
+            ))
+        except (TypeError, ValueError, KeyError, AttributeError):
+            raise ValueError(f"{path}:{line}: not a truth row: {row}") from None
+    out.sort(key=lambda r: r.t)
+    return out
+
+
 def load_truth(path: str | os.PathLike[str]) -> list[TruthSample]:
-    """The fixtures' truth CSV; ValueError names the file and the line."""
+    """A truth file: the fixtures' CSV (t since the first range) or the SITL stub's `--truth` file
+    (CSV or JSON lines, t on the autopilot boot clock); ValueError names the file and the line."""
+    with open(path, newline="") as f:
+        head = f.read(1 << 12).lstrip()
+    if head.startswith("{"):  # the stub's JSON lines
+        with open(path) as f:
+            lines = [(n, ln) for n, ln in enumerate(f, start=1) if ln.strip()]
+        values = []
+        for n, ln in lines:
+            try:
+                values.append(json.loads(ln))
+            except json.JSONDecodeError:
+                raise ValueError(f"{path}:{n}: not JSON") from None
+        return _stub_truth(values, path, 1)
     rows: list[TruthSample] = []
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
+        if set(reader.fieldnames or ()) >= _STUB_TRUTH:
+            return _stub_truth(reader, path, 2)
         missing = {"t", "tn", "te"} - set(reader.fieldnames or ())
         if missing:
             raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
@@ -235,19 +273,21 @@ def compare_truth(
     steps: list[ReplayStep], first_range_time_s: float, rows: list[TruthSample]
 ) -> TruthComparison:
     times = [r.t for r in rows]
+    # the rows' clock: the fixtures' t counts from the first range, the stub's is the boot clock
+    origin = 0.0 if rows and rows[0].boot_clock else first_range_time_s
     ts: list[float] = []
     errs: list[float] = []
     mismatch = 0.0
     for s in steps:
         if s.estimate is None:
             continue
-        t = s.time_s - first_range_time_s
-        target = _interp(rows, times, t, "target")
+        target = _interp(rows, times, s.time_s - origin, "target")
         if target is None:
             continue
+        t = s.time_s - first_range_time_s
         ts.append(t)
         errs.append(math.dist(s.estimate.position, target))
-        vehicle = _interp(rows, times, t, "vehicle")
+        vehicle = _interp(rows, times, s.time_s - origin, "vehicle")
         if vehicle is not None and s.observer is not None and all(map(math.isfinite, vehicle)):
             mismatch = max(mismatch, math.dist(vehicle, s.observer))
     return TruthComparison(ts, errs, mismatch)
@@ -464,7 +504,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="overrides",
                         help="override a config key, e.g. estimator.q=0.001 (YAML value; repeatable)")
     parser.add_argument("--truth", metavar="FILE",
-                        help="truth CSV (t, vn, ve, tn, te, mode) to report the error against")
+                        help="truth to report the error against: the fixtures' CSV (t, vn, ve, tn, te, "
+                             "mode) or the SITL stub's --truth file (CSV or JSON lines)")
     parser.add_argument("--ignore-covariance", action="store_true",
                         help="ignore DISTANCE_SENSOR.covariance and use estimator.sigma_r (the shared "
                              "recordings' radio fills it with something that is not its noise)")

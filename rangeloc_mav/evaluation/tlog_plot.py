@@ -364,7 +364,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--every", type=float, default=5.0, metavar="S",
                         help="covariance ellipse and heading arrow spacing (default: 5 s)")
     parser.add_argument("--truth", metavar="FILE",
-                        help="truth CSV (t, vn, ve, tn, te, mode): draw the target's true track")
+                        help="truth (the fixtures' CSV or the SITL stub's --truth file): draw the "
+                             "target's true track")
     parser.add_argument("--ignore-covariance", action="store_true",
                         help="ignore DISTANCE_SENSOR.covariance when re-estimating (see replay --help)")
 

@@ -372,21 +372,27 @@ def fly(args: argparse.Namespace) -> dict[str, Any]:
     result["ranges_rejected_by_reason"] = counters.get("ranges_rejected_by_reason")
     states = [s for s in result.get("states", []) if s != "stopped"]
     result["state"] = states[-1] if states else counters.get("state")
-    result["plots"] = [] if args.no_plots else _plots(result.get("tlog"), out)
+    result["plots"] = [] if args.no_plots else _plots(result.get("tlog"), out, cfg_path, truth)
     result["truth"] = str(truth)
     result["service_log"] = str(out / "service.log")
     return result
 
 
-def _plots(tlog: str | None, out: Path) -> list[str]:
+def _plots(tlog: str | None, out: Path, config: Path | None = None, truth: Path | None = None) -> list[str]:
+    """The flight's figures: the service config gives the turn-rate limit line and the range source ids;
+    the stub's truth file (when written) the target's true track."""
     if tlog is None:
         return []
     try:
+        from rangeloc_mav.config import load_app_config
         from rangeloc_mav.evaluation.tlog_plot import plot_tlog  # written by another engineer
     except ImportError:
         return []
     try:
-        return [str(p) for p in plot_tlog(Path(tlog), out)]
+        app = load_app_config(config) if config is not None else None
+        has_truth = truth is not None and truth.exists() and truth.stat().st_size > 0
+        return [str(p) for p in plot_tlog(Path(tlog), out, app_config=app,
+                                          truth=truth if has_truth else None)]
     except Exception as exc:  # a plot must not fail the flight's summary
         print(f"rangeloc-mav demo: plotting failed: {exc}", file=sys.stderr)
         return []
