@@ -407,8 +407,6 @@ class Service:
         elif up.rejection is not None:
             self.ranges_rejected[up.rejection.reason] += 1
         est = up.estimate
-        if est is not None:
-            self._record(mm.estimate_record(est))
         cmd = result.command
         velocity: tuple[float, float] | None = None
         if cmd is not None and est is not None:
@@ -416,6 +414,8 @@ class Service:
                                                self.config.safety.min_standoff)
             self.commands_sent["standoff_limited"] += int(limited)
             self.streamer.set_command(velocity, cmd.yaw)
+        if est is not None:  # after the setpoint: the tlog record is not on the range -> setpoint path
+            self._record(mm.estimate_record(est))
         valid = est is not None and est.healthy
         self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged))
         if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -58,6 +59,11 @@ def run_config(config: AppConfig, *, summary_json: str | None = None, duration: 
 
     async def main() -> int:
         service = Service(config)
+        # Everything loaded so far (modules, numpy, the pymavlink dialect: ~80k objects) lives for
+        # the whole run; frozen, a full collection no longer walks it (15-40 ms pauses on the
+        # range -> setpoint path, measured by `rangeloc-mav bench`).
+        gc.collect()
+        gc.freeze()
         if duration is not None:
             asyncio.get_running_loop().call_later(duration, service.request_stop, "duration reached")
         try:
