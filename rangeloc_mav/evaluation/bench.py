@@ -571,6 +571,10 @@ def measure_service(plan: Plan, progress: Any = None) -> tuple[dict[str, float],
         "e2e_lost": idle["lost"],
         "e2e_loaded_samples": len(lat_l),
         "e2e_loaded_lost": loaded["lost"],
+        # the tracker's ring bank (24 EKFs) runs until it collapses, some 10-15 s into the ranges:
+        # the first 15 s of the idle window (750 samples after a ~1 s warm-up) hold that phase
+        "e2e_p99_first_15s_ms": _percentile(lat[:750], 99),
+        "e2e_p99_after_15s_ms": _percentile(lat[750:], 99) if len(lat) > 750 else math.nan,
         "e2e_p50_loaded_ms": _percentile(lat_l, 50),
         "e2e_max_loaded_ms": max(lat_l),
         "load_msg_per_s": blast.get("sent", 0) / blast["seconds"] if blast.get("seconds") else math.nan,
@@ -649,7 +653,9 @@ def format_table(report: dict[str, Any]) -> str:
     lines += ["", f"  e2e samples {d['e2e_samples']} (lost {d['e2e_lost']}), "
                   f"loaded {d['e2e_loaded_samples']} "
                   f"(lost {d['e2e_loaded_lost']}) at {_fmt(d['load_msg_per_s'])} msg/s; loaded p50 "
-                  f"{_fmt(d['e2e_p50_loaded_ms'])} ms, max {_fmt(d['e2e_max_loaded_ms'])} ms"]
+                  f"{_fmt(d['e2e_p50_loaded_ms'])} ms, max {_fmt(d['e2e_max_loaded_ms'])} ms",
+              f"  idle p99 over the first 15 s (ring bank) {_fmt(d['e2e_p99_first_15s_ms'])} ms, "
+              f"after {_fmt(d['e2e_p99_after_15s_ms'])} ms"]
     return "\n".join(lines)
 
 
