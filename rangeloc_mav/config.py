@@ -391,9 +391,13 @@ class LoggingConfig:
     tlog_max_file_bytes: int = 64 * 1024 * 1024  # a file above this is closed and a new one started
     tlog_max_total_bytes: int = 1024 * 1024 * 1024  # oldest tlogs are deleted above this
     tlog_min_free_bytes: int = 256 * 1024 * 1024  # below this free space tlog writing stops
-    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    level: str = "INFO"  # DEBUG, INFO, WARNING or ERROR (any case)
 
     def __post_init__(self) -> None:
+        level = self.level.upper()
+        require(level in ("DEBUG", "INFO", "WARNING", "ERROR"), "level",
+                f"must be one of DEBUG, INFO, WARNING, ERROR, got {self.level!r}")
+        object.__setattr__(self, "level", level)  # frozen: normalise once, here
         require(self.tlog_max_file_bytes >= 4096, "tlog_max_file_bytes", "must be >= 4096")
         require(
             self.tlog_max_total_bytes >= self.tlog_max_file_bytes,
