@@ -198,6 +198,8 @@ class EstimatorConfig:
     batch_window: float = 5.0  # s after a prior start during which all ranges are re-linearised (0 = off)
     rejection_recovery: Literal["inflate", "restart"] = "inflate"  # first answer to a run of rejections
     inflate_hold: float = 10.0  # s: a second run of rejections this soon after an inflation restarts
+    inflate_min_track: float = 5.0  # s a single EKF must track before a run of rejections may inflate it
+    inflate_revert: int = 10  # ranges in a row the pre-inflation state accepts to go back to it (0 = never)
     init: InitConfig = field(default_factory=InitConfig)
 
     def __post_init__(self) -> None:
@@ -213,6 +215,9 @@ class EstimatorConfig:
         require(self.rejection_recovery in ("inflate", "restart"), "rejection_recovery",
                 "must be inflate or restart")
         require(self.inflate_hold >= 0 and math.isfinite(self.inflate_hold), "inflate_hold", "must be >= 0")
+        require(self.inflate_min_track >= 0 and math.isfinite(self.inflate_min_track), "inflate_min_track",
+                "must be >= 0")
+        require(self.inflate_revert >= 0, "inflate_revert", "must be >= 0")
         require(0 <= self.batch_window <= 30 and math.isfinite(self.batch_window), "batch_window",
                 "must be in [0, 30] s")
 

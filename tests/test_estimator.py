@@ -198,28 +198,91 @@ def test_consecutive_rejections_reinitialise() -> None:
     assert tr.rejections_by_reason == {GATE_REASON: n - 1} and tr.mode == "ring"
 
 
-def test_consecutive_rejections_inflate_first_then_restart() -> None:
-    """Default: the first run of rejections keeps the EKF's state and widens its covariance to fit
-    the range; a second run within inflate_hold restarts from a ring."""
+def _tracked_tracker(seconds: float) -> tuple[TargetTracker, float]:
+    """A prior tracker that has tracked a target at the origin for `seconds` (observer on a 40 m
+    circle, exact ranges). Returns it and the time of its last range."""
     tr = _started_tracker()
+    k = 0
+    for k in range(1, round(seconds / DT) + 1):
+        t = k * DT
+        assert tr.process(RangeMeasurement(t, 40.0), _on_circle(t)).accepted
+    return tr, k * DT
+
+
+def _on_circle(t: float) -> tuple[float, float]:
+    return (40.0 * math.cos(0.25 * t), 40.0 * math.sin(0.25 * t))
+
+
+def test_consecutive_rejections_inflate_first_then_restart() -> None:
+    """Default: the first run of rejections from a filter that has tracked for inflate_min_track s
+    keeps the EKF's state and widens its covariance to fit the range; a second run within
+    inflate_hold restarts from a ring."""
+    tr, t0 = _tracked_tracker(6.0)
     n = tr.config.max_consecutive_rejections
     f = tr.filter
     for k in range(1, n):
-        assert not tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0)).accepted
-    u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0))
+        assert not tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), _on_circle(t0 + 0.1 * k)).accepted
+    t0 += 0.1 * n
+    u = tr.process(RangeMeasurement(t0, 140.0), _on_circle(t0))
     assert u.accepted and u.reinitialised and tr.mode == "ekf" and tr.filter is f
     assert tr.last_reinit_reason == "too many consecutive rejections (covariance inflated)"
     assert u.estimate.position_sigma_m > 50.0  # widened to the 100 m disagreement
     # make the filter confident again, then let the ranges disagree by 100 m once more: a second
     # run of rejections within inflate_hold gives up on the filter and restarts from a ring
     tr.filter.kf.P = np.diag([0.25, 0.25, 0.01, 0.01])
-    z = math.hypot(tr.filter.x[0] - 40.0, tr.filter.x[1]) + 100.0
-    t0 = 0.1 * n
     for k in range(1, n + 1):
-        u = tr.process(RangeMeasurement(t0 + 0.1 * k, z), (40.0, 0.0))
+        t = t0 + 0.1 * k
+        c = _on_circle(t)
+        z = math.hypot(tr.filter.x[0] - c[0], tr.filter.x[1] - c[1]) + 100.0
+        u = tr.process(RangeMeasurement(t, z), c)
     assert u.reinitialised and tr.mode == "ring"
     assert tr.last_reinit_reason == "too many consecutive rejections"
     assert tr.reinitialisations == 2
+
+
+@pytest.mark.parametrize(("tracked", "inflated"), [(2.0, False), (6.0, True)])
+def test_a_young_filter_is_restarted_not_inflated(tracked: float, inflated: bool) -> None:
+    """A run of rejections that starts less than inflate_min_track (5 s) after the single filter
+    began (a fresh ring collapse that picked the wrong hypothesis: ring-start run 81) restarts from
+    a ring; after a longer good track the same run inflates."""
+    tr, t0 = _tracked_tracker(tracked)
+    n = tr.config.max_consecutive_rejections
+    for k in range(1, n + 1):
+        u = tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), _on_circle(t0 + 0.1 * k))
+    assert u.reinitialised
+    assert (tr.mode == "ekf") is inflated
+    assert tr.last_reinit_reason == ("too many consecutive rejections (covariance inflated)" if inflated
+                                     else "too many consecutive rejections")
+
+
+@pytest.mark.parametrize("revert", [10, 0])
+def test_outlier_burst_goes_back_to_the_kept_track(revert: int) -> None:
+    """A 2 s burst of +25 m outliers after a good track: the run inflates the filter, which swallows
+    the burst's last range; the state kept from before the inflation accepts the good ranges after
+    the burst and, after inflate_revert of them in a row, the tracker goes back to it. Without the
+    revert (inflate_revert 0) the inflated filter keeps the outlier's error."""
+    cfg = dataclasses.replace(_started_tracker().config, inflate_revert=revert)
+    tr = TargetTracker(cfg)
+    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
+    t = 0.0
+    for k in range(1, 121):  # 12 s on the circle
+        t = k * DT
+        tr.process(RangeMeasurement(t, 40.0), _on_circle(t))
+    n = cfg.max_consecutive_rejections
+    for k in range(1, n + 1):  # the burst: exactly one run of rejections, then the inflation
+        t = (120 + k) * DT
+        tr.process(RangeMeasurement(t, 65.0), _on_circle(t))
+    assert tr.last_reinit_reason == "too many consecutive rejections (covariance inflated)"
+    for k in range(1, 31):  # 3 s of good ranges
+        t = (120 + n + k) * DT
+        tr.process(RangeMeasurement(t, 40.0), _on_circle(t))
+    e = tr.estimate()
+    err = math.hypot(*e.position)
+    if revert:
+        assert tr.last_reinit_reason == "outlier run over: back to the track kept before the inflation"
+        assert err < 0.5 and e.position_sigma_m < 3.0, (err, e.position_sigma_m)
+    else:
+        assert err > 2.0, (err, e.position_sigma_m)  # the baseline really is worse
 
 
 @pytest.mark.parametrize(("window", "limit"), [(5.0, 0.05), (0.0, None)])

@@ -69,7 +69,11 @@ class TargetTracker:
         self._ekf: RangeEKF | None = None
         self._bank: RingBank | None = None
         self._batch: StartBatch | None = None
+        self._shadow: RangeEKF | None = None  # the state kept from before an inflation (see _inflate)
+        self._shadow_run = 0  # ranges in a row the shadow accepted
         self._inflated_at = -math.inf
+        self._single_since = math.inf  # when the current single EKF started (prior start or collapse)
+        self._run_started = math.inf  # time of the first rejection of the current run
         self._consecutive_rejections = 0
         self.accepted = 0
         self.rejected = 0
@@ -167,6 +171,8 @@ class TargetTracker:
             health = self._bank.best().health(cfg.max_position_sigma) if ok else None
         else:
             assert self._ekf is not None
+            if self._shadow is not None and self._shadow_accepts(m, sigma, obs):
+                return self._revert(m)
             self._ekf.predict(m.time_s)
             ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
             if ok and self._batch is not None:
@@ -175,6 +181,8 @@ class TargetTracker:
         if not ok and math.isnan(nis):  # NaN in the filter, not an outlier
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
         if not ok:
+            if self._consecutive_rejections == 0:
+                self._run_started = m.time_s
             if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
                 if self._can_inflate(m.time_s):
                     return self._inflate(m, obs, sigma)
@@ -188,13 +196,20 @@ class TargetTracker:
             if single is not None:
                 log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", m.time_s, len(self._bank))
                 self._ekf, self._bank = single, None
+                self._single_since = m.time_s
         self.accepted += 1
         return TrackerUpdate(True, None, self._estimate(None), False)
 
     def _can_inflate(self, time_s: float) -> bool:
+        """Inflate only a filter that had earned it: one that tracked on its own (accepting the
+        ranges) for `inflate_min_track` s before this run of rejections began. A run that starts
+        soon after a collapse says the bank picked the wrong hypothesis, and the state is not worth
+        keeping (ring-start run 81); a run after a long good track is an outlier burst or a
+        manoeuvre (faults-demo), and the state is."""
         cfg = self.config
         return (cfg.rejection_recovery == "inflate" and self._ekf is not None
-                and time_s - self._inflated_at > cfg.inflate_hold)
+                and time_s - self._inflated_at > cfg.inflate_hold
+                and self._run_started - self._single_since >= cfg.inflate_min_track)
 
     def _inflate(self, m: RangeMeasurement, obs: tuple[float, float], sigma: float) -> TrackerUpdate:
         """A run of rejections from a single EKF: the target manoeuvred, or the sensor sends a burst
@@ -202,7 +217,12 @@ class TargetTracker:
         restart throws that away) and widen the covariance so that the current range fits:
             P <- P + diag(d^2, d^2, sv^2, sv^2),  d = |z - h(x-)|,  sv = init.velocity_sigma
         then update with this range. If the ranges still disagree within `inflate_hold` seconds, the
-        next run of rejections restarts with `init.reinit_mode`."""
+        next run of rejections restarts with `init.reinit_mode`.
+
+        The state from before the inflation is kept as a shadow for `inflate_hold` s and runs on
+        every range, gated: an outlier burst (+25 m for 2 s on faults-demo) is exactly a run that
+        the inflated filter swallows and that the old state, once the burst is over, fits again.
+        When the shadow accepts `inflate_revert` ranges in a row, the tracker goes back to it."""
         ekf = self._ekf
         assert ekf is not None
         self.reinitialisations += 1
@@ -212,6 +232,8 @@ class TargetTracker:
         self._inflated_at = m.time_s
         self._consecutive_rejections = 0
         self._batch = None
+        self._shadow = ekf.copy() if self.config.inflate_revert > 0 else None
+        self._shadow_run = 0
         x, p = ekf.x, ekf.P
         d = abs(m.range_m - math.hypot(x[0] - obs[0], x[1] - obs[1]))
         sv = self.config.init.velocity_sigma
@@ -219,6 +241,33 @@ class TargetTracker:
         ok, _nis, _ = ekf.update(m.range_m, sigma, obs)  # ungated: the covariance was sized for it
         if not ok:
             return self._start(m, obs, sigma, self.config.init.reinit_mode, "too many consecutive rejections")
+        self.accepted += 1
+        return TrackerUpdate(True, None, self._estimate(None), True)
+
+    def _shadow_accepts(self, m: RangeMeasurement, sigma: float, obs: tuple[float, float]) -> bool:
+        """Run the pre-inflation state on this range (gated); True once it has accepted
+        `inflate_revert` ranges in a row: the run of rejections was a transient (an outlier burst)
+        and the old track is right again. Dropped `inflate_hold` s after the inflation."""
+        shadow = self._shadow
+        assert shadow is not None
+        if m.time_s - self._inflated_at > self.config.inflate_hold:
+            self._shadow = None
+            return False
+        shadow.predict(m.time_s)
+        ok, _nis, _ = shadow.update(m.range_m, sigma, obs, self.gate)
+        self._shadow_run = self._shadow_run + 1 if ok else 0
+        return self._shadow_run >= self.config.inflate_revert and shadow.health(
+            self.config.max_position_sigma) is None
+
+    def _revert(self, m: RangeMeasurement) -> TrackerUpdate:
+        """Back to the track kept before the inflation (already updated with this range)."""
+        assert self._shadow is not None
+        log.debug("back to the pre-inflation track at t=%.3f after %d ranges it accepted", m.time_s,
+                  self._shadow_run)
+        self._ekf, self._shadow = self._shadow, None
+        self._consecutive_rejections = 0
+        self._inflated_at = -math.inf  # the inflation was spent on a transient: a later run may inflate
+        self.last_reinit_reason = "outlier run over: back to the track kept before the inflation"
         self.accepted += 1
         return TrackerUpdate(True, None, self._estimate(None), True)
 
@@ -257,6 +306,8 @@ class TargetTracker:
             log.debug("re-initialising at t=%.3f: %s", m.time_s, reinit_reason)
         self._consecutive_rejections = 0
         self._batch = None
+        self._shadow = None
+        self._single_since = m.time_s
         if mode == "prior" and cfg.init.position is not None:
             self._bank = None
             self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order, cfg.iterations)
@@ -267,6 +318,7 @@ class TargetTracker:
                 self._refine(m, sigma, obs)
             if not ok:
                 self._consecutive_rejections = 1
+                self._run_started = m.time_s
                 rej = Rejection(m.time_s, GATE_REASON, m.range_m, nis)
                 self.rejected += 1
                 self.rejections_by_reason[GATE_REASON] = self.rejections_by_reason.get(GATE_REASON, 0) + 1
