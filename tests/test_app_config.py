@@ -97,4 +97,4 @@ def test_configuration_reference_lists_every_key_and_is_current() -> None:
     for key in _leaf_keys(AppConfig):
         assert f"| `{key}` |" in doc, f"{key} missing from docs/configuration.md"
     assert doc == config_docs.render(), (
-        "docs/configuration.md is stale: python -m rangeloc_mav.service.config_docs > docs/configuration.md")
+        "docs/configuration.md is stale: python -m rangeloc_mav.service.config_docs --write")

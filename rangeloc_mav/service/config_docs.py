@@ -1,6 +1,6 @@
-"""docs/configuration.md, generated from the config dataclasses (type, default, unit and meaning).
+"""The configuration reference, generated from the config dataclasses (type, default, unit, meaning).
 
-    python -m rangeloc_mav.service.config_docs > docs/configuration.md
+    python -m rangeloc_mav.service.config_docs --write    # docs/configuration.md and the README's block
 
 The meaning and unit come from each field's trailing comment in rangeloc_mav/config.py, so the
 reference cannot drift from the code (a test compares the file with this output).
@@ -65,9 +65,10 @@ def rows(cls: type = AppConfig, prefix: str = "") -> list[tuple[str, str, str, s
     return out
 
 
-def render() -> str:
+def render(heading: str = "#") -> str:
+    """The reference as Markdown; `heading` is the top level's marker (sections get one more #)."""
     lines = [
-        "# Configuration reference",
+        f"{heading} Configuration reference",
         "",
         "`rangeloc-mav run --config FILE` reads one YAML file (example: `config/rangeloc-mav.yaml`).",
         "Every key is optional. An unknown key, a wrong type or an impossible value stops the service",
@@ -75,7 +76,7 @@ def render() -> str:
         "Units are SI (m, s, m/s, rad, rad/s) unless the meaning says otherwise.",
         "",
         "Generated from the dataclasses in `rangeloc_mav/config.py` by",
-        "`python -m rangeloc_mav.service.config_docs > docs/configuration.md`; do not edit by hand.",
+        "`python -m rangeloc_mav.service.config_docs --write`; do not edit by hand.",
         "",
     ]
     section = None
@@ -83,11 +84,41 @@ def render() -> str:
         top = key.split(".")[0] if "." in key else ""
         if top != section:
             section = top
-            lines += ["", f"## `{top}`" if top else "## top level", "",
+            lines += ["", f"{heading}# `{top}`" if top else f"{heading}# top level", "",
                       "| key | type | default | meaning |", "|---|---|---|---|"]
         lines.append(f"| `{key}` | {tp} | `{default}` | {meaning.replace('|', '/')} |")
     return "\n".join(lines).replace("\n\n\n", "\n\n") + "\n"
 
 
+README_BEGIN = "<!-- configuration reference: generated, do not edit (config_docs --write) -->"
+README_END = "<!-- end of configuration reference -->"
+
+
+def readme_block() -> str:
+    """What stands between the README's markers: the reference one heading level down."""
+    return f"{README_BEGIN}\n{render('##')}{README_END}"
+
+
+def update_readme(text: str) -> str:
+    """README text with its reference block replaced by the current one."""
+    start, end = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+    return text[:start] + readme_block() + text[end:]
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+    from pathlib import Path
+
+    args = sys.argv[1:] if argv is None else argv
+    if args != ["--write"]:
+        print(render(), end="")
+        return 0
+    root = Path(__file__).resolve().parents[2]
+    (root / "docs" / "configuration.md").write_text(render())
+    readme = root / "README.md"
+    readme.write_text(update_readme(readme.read_text()))
+    return 0
+
+
 if __name__ == "__main__":
-    print(render(), end="")
+    raise SystemExit(main())
