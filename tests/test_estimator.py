@@ -15,11 +15,13 @@ import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
-from rangeloc_mav.config import EstimatorConfig, InitConfig
+from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
 from rangeloc_mav.guidance import optimal_heading
+from rangeloc_mav.guidance.band import make_band
+from rangeloc_mav.guidance.strategies import GuidanceProblem
 
 DT = 0.1
 SIGMAS = np.zeros(1000)  # position sigma per step of the last _circle_run (for the gap test)
@@ -392,8 +394,11 @@ def test_nees_moving_target_mean_close_to_dof() -> None:
     assert 3.5 <= float(nees[:, 50:].mean()) <= 5.0
 
 
-@pytest.mark.xfail(strict=True, reason="measured 88% of steps inside (78% before the second-order update and "
-                   "the batch start; mean NEES 4.2, 4.4-4.6 at 5-15 s): still ~10% overconfident early")
+@pytest.mark.xfail(strict=True, reason=(
+    "measured 88% of steps inside on these seeds (78% before the second-order update and the batch "
+    "start); 70-97% on 4 other 100-run seed sets, mean NEES after 5 s 4.09-4.43. Not the batch "
+    "hand-over (NEES 2.7-3.0 in the window; 4.6 at 10-15 s with batch_window 0 too): median per-run "
+    "NEES is 4.02, a few runs (top 3 of 100: 7.9-10) make the mean ~5% high"))
 def test_nees_consistency_moving() -> None:
     nees = _nees_runs(True, 100, 300)
     inside = _fraction_inside(nees, 50)
@@ -426,9 +431,11 @@ def test_three_second_gap_predicts_only_and_recovers() -> None:
 # --- ring initialisation with the guidance law flying on the estimate ---------------------------
 
 
-def _ring_run(seed: int, random_target: bool, t_end: float, sigma_r: float = 1.0) -> np.ndarray:
+def _ring_run(seed: int, random_target: bool, t_end: float, sigma_r: float = 1.0,
+              band: GuidanceConfig | None = None) -> np.ndarray:
     """The paper's start geometry (observer (20, 50), heading 0, 20 m/s, 1 rad/s, Ts 0.1 s) with the
-    law flying on the tracker's estimate. Returns the position error per step."""
+    law flying on the tracker's estimate: the paper's one-step law, or with `band` the project's
+    range-band strategy (guidance/band.py). Returns the position error per step."""
     rng = np.random.default_rng(seed)
     obs, heading, speed, rate = np.array([20.0, 50.0]), 0.0, 20.0, 1.0
     if random_target:
@@ -439,6 +446,7 @@ def _ring_run(seed: int, random_target: bool, t_end: float, sigma_r: float = 1.0
         tgt, th = np.array([0.0, 0.0]), 0.54
     vt = 5.83 * np.array([math.cos(th), math.sin(th)])
     tr = TargetTracker(EstimatorConfig(sigma_r=sigma_r))
+    strategy = make_band(band) if band is not None else None
     steps = round(t_end / DT) + 1
     err = np.zeros(steps)
     for k in range(steps):
@@ -446,7 +454,11 @@ def _ring_run(seed: int, random_target: bool, t_end: float, sigma_r: float = 1.0
         e = tr.process(RangeMeasurement(k * DT, z), (float(obs[0]), float(obs[1]))).estimate
         err[k] = math.hypot(e.position[0] - tgt[0], e.position[1] - tgt[1])
         rel = (obs[0] - e.position[0], obs[1] - e.position[1])
-        heading = optimal_heading(rel, (e.velocity[0] * DT, e.velocity[1] * DT), heading, speed, DT, rate)
+        step = (e.velocity[0] * DT, e.velocity[1] * DT)
+        if strategy is None:
+            heading = optimal_heading(rel, step, heading, speed, DT, rate)
+        else:
+            heading = strategy(GuidanceProblem(rel, step, heading, speed, DT, rate)).heading
         obs = obs + speed * DT * np.array([math.cos(heading), math.sin(heading)])
         tgt = tgt + vt * DT
     return err
@@ -463,12 +475,20 @@ def test_ring_init_converges_from_paper_geometry() -> None:
     assert sum(ok) >= 95, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 15 s"
 
 
+# The band strategy as the product flies it on the paper's vehicle (20 m/s, 1 rad/s), defaults
+# otherwise (band 15-40 m).
+FAR_BAND = GuidanceConfig(strategy="band", speed=20.0, max_turn_rate=1.0, period=DT)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 59/100 (about 50 before the estimator changes): the one-step"
-                   " law drifts away from far targets (final ranges 150-400 m), so the geometry limits the "
-                   "error to its sigma of 3-10 m; the band strategy (not on main yet) is meant to fly this")
 def test_ring_init_converges_target_anywhere_50_200m() -> None:
-    ok = [_converged_within(_ring_run(4000 + i, True, 30.0)) for i in range(100)]
+    """Issue 3: ring init, target anywhere 50-200 m away, "the law flying on its estimate". The
+    paper's one-step law never closes range (Corollary 1) and drifts away from a far target (59/100
+    measured, final ranges 150-400 m), so the geometry, not the estimator, limits the error there.
+    The project's law for this case is the range-band strategy (docs/band.md, issue 11): it flies the
+    paper's law inside the band and closes range outside it, so this test flies `band`. The
+    paper-geometry ring test above keeps the paper's law."""
+    ok = [_converged_within(_ring_run(4000 + i, True, 30.0, band=FAR_BAND)) for i in range(100)]
     assert sum(ok) >= 90, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 30 s"
 
 
