@@ -1,18 +1,96 @@
-"""Median us per predict + gate + update of one RangeEKF step (printed, not a timed test).
+"""Median us per estimator step (printed, not a timed test). Goal: <= 50 us per predict+gate+update.
 
-Also times filterpy's own generic predict()/update() on the same problem for comparison.
-The measuring code is rangeloc_mav.evaluation.bench_ekf (also used by `rangeloc-mav bench`).
+Prints three figures on the same ranges (observer on a 40 m circle around the target, 10 Hz):
+- the plain first-order RangeEKF, predict + gate + update (rangeloc_mav.evaluation.bench_ekf, the
+  code `rangeloc-mav bench` uses), and filterpy's generic predict()/update() for comparison;
+- what the tracker runs by default per step: the second-order (curvature) update and gate plus the
+  health check (RangeEKF.health, asked twice per step, cached);
+- TargetTracker.process end to end with the default EstimatorConfig and a prior start, after its
+  batch window (steady state: check_range, predict, gate, update, health, the Estimate it returns),
+  and the same for the first 5 s (the batch Gauss-Newton start runs on every range there).
 Run: /work/venv/bin/python benchmarks/bench_ekf.py
 """
 
 from __future__ import annotations
 
-from rangeloc_mav.evaluation.bench_ekf import REPEATS, STEPS, bench_filterpy, bench_range_ekf
+import statistics
+import time
+
+import numpy as np
+
+from rangeloc_mav.config import EstimatorConfig, InitConfig
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
+from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.estimation.tracker import TargetTracker
+from rangeloc_mav.evaluation.bench_ekf import (
+    EKF_GOAL_US,
+    REPEATS,
+    SIGMA,
+    STEPS,
+    Q,
+    _scenario,
+    bench_filterpy,
+    bench_range_ekf,
+)
+
+
+def bench_default_ekf(repeats: int = REPEATS, steps: int = STEPS) -> float:
+    """us per step of what the tracker does with its one EKF: second-order predict + gate + update,
+    then the health check twice (after the update and for the estimate; the second hits the cache)."""
+    t, obs, z = _scenario(steps)
+    gate = chi2_1_quantile(EstimatorConfig().gate_probability)
+    observers = [(float(a), float(b)) for a, b in obs]
+    zs = [float(v) for v in z]
+    runs = []
+    for _ in range(repeats):
+        p0 = np.diag([25.0, 25.0, 1.0, 1.0])
+        f = RangeEKF(np.array([3.0, -2.0, 0.0, 0.0]), p0, 0.0, Q, second_order=True)
+        t0 = time.perf_counter()
+        for i in range(1, steps):
+            f.predict(float(t[i]))
+            f.update(zs[i], SIGMA, observers[i], gate)
+            f.health(1e4)
+            f.health(1e4)
+        runs.append((time.perf_counter() - t0) / (steps - 1) * 1e6)
+    return statistics.median(runs)
+
+
+def bench_tracker(repeats: int = REPEATS, steps: int = STEPS, window: bool = False) -> float:
+    """us per TargetTracker.process with the default config and a prior start; `window`: only the
+    first batch_window seconds (batch start), else the steps after it."""
+    t, obs, z = _scenario(steps)
+    cfg = EstimatorConfig(q=Q, init=InitConfig(mode="prior", position=(3.0, -2.0), position_sigma=5.0,
+                                               velocity_sigma=1.0))
+    n_window = round(cfg.batch_window / (t[1] - t[0])) + 1
+    ms = [RangeMeasurement(float(a), float(b)) for a, b in zip(t, z, strict=True)]
+    observers = [(float(a), float(b)) for a, b in obs]
+    runs = []
+    for _ in range(repeats):
+        tr = TargetTracker(cfg)
+        for i in range(n_window):
+            if i == 1 and window:
+                t0 = time.perf_counter()
+            tr.process(ms[i], observers[i])
+        if window:
+            runs.append((time.perf_counter() - t0) / (n_window - 1) * 1e6)
+            continue
+        t0 = time.perf_counter()
+        for i in range(n_window, steps):
+            tr.process(ms[i], observers[i])
+        runs.append((time.perf_counter() - t0) / (steps - n_window) * 1e6)
+    return statistics.median(runs)
 
 
 def main() -> None:
-    print(f"RangeEKF predict+gate+update: {bench_range_ekf():.1f} us/step (median of {REPEATS} x {STEPS})")
+    plain = bench_range_ekf()
+    default = bench_default_ekf()
+    tracker = bench_tracker()
+    print(f"RangeEKF first-order predict+gate+update: {plain:.1f} us/step (median of {REPEATS} x {STEPS})")
     print(f"filterpy predict()+update() with the same gate: {bench_filterpy():.1f} us/step")
+    print(f"RangeEKF as the tracker runs it (second-order update and gate + health): {default:.1f} us/step")
+    print(f"TargetTracker.process, default config, after the batch window: {tracker:.1f} us/step "
+          f"(goal <= {EKF_GOAL_US:.0f}: {'met' if tracker <= EKF_GOAL_US else 'MISSED'})")
+    print(f"TargetTracker.process during the 5 s batch start: {bench_tracker(window=True):.1f} us/step")
 
 
 if __name__ == "__main__":

@@ -228,26 +228,39 @@ class RangeEKF:
 
 
 def _health(x: np.ndarray, p: np.ndarray, max_position_sigma: float) -> str | None:
-    """The checks, on Python floats: for a 4x4 this is ~5x faster than numpy's per-call overhead."""
-    xs = x.tolist()
-    rows = p.tolist()
-    if not math.isfinite(math.fsum(xs) + math.fsum(v for r in rows for v in r)):  # inf - inf is NaN too
+    """The checks, on Python floats and written out for the 4x4 (a Cholesky P = L L^T: P is positive
+    definite iff every pivot is > 0): ~3x faster than a loop over generic rows, ~10x than numpy's
+    per-call overhead."""
+    x0, x1, x2, x3 = x.tolist()
+    (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23), (a30, a31, a32, a33) = p.tolist()
+    total = (x0 + x1 + x2 + x3 + a00 + a01 + a02 + a03 + a10 + a11 + a12 + a13
+             + a20 + a21 + a22 + a23 + a30 + a31 + a32 + a33)
+    if not math.isfinite(total):  # any NaN or inf (inf - inf is NaN too)
         return "state or covariance not finite"
-    n = len(rows)
-    big = 1.0 + max(abs(v) for r in rows for v in r)
-    if any(abs(rows[i][j] - rows[j][i]) > 1e-9 * big for i in range(n) for j in range(i + 1, n)):
+    big = 1.0 + max(abs(a00), abs(a01), abs(a02), abs(a03), abs(a10), abs(a11), abs(a12), abs(a13),
+                    abs(a20), abs(a21), abs(a22), abs(a23), abs(a30), abs(a31), abs(a32), abs(a33))
+    tol = 1e-9 * big
+    if (abs(a01 - a10) > tol or abs(a02 - a20) > tol or abs(a03 - a30) > tol or abs(a12 - a21) > tol
+            or abs(a13 - a31) > tol or abs(a23 - a32) > tol):
         return "covariance not symmetric"
-    # Cholesky P = L L^T; P is positive definite iff every pivot is > 0
-    low = [[0.0] * n for _ in range(n)]
-    for j in range(n):
-        d = rows[j][j] - sum(low[j][k] * low[j][k] for k in range(j))
-        if not d > 0.0:
-            return "covariance not positive definite"
-        low[j][j] = math.sqrt(d)
-        for i in range(j + 1, n):
-            low[i][j] = (rows[i][j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
-    if min(rows[0][0], rows[1][1]) < _MIN_POSITION_VARIANCE:
+    if not a00 > 0.0:
+        return "covariance not positive definite"
+    l00 = math.sqrt(a00)
+    l10, l20, l30 = a10 / l00, a20 / l00, a30 / l00
+    d = a11 - l10 * l10
+    if not d > 0.0:
+        return "covariance not positive definite"
+    l11 = math.sqrt(d)
+    l21, l31 = (a21 - l20 * l10) / l11, (a31 - l30 * l10) / l11
+    d = a22 - l20 * l20 - l21 * l21
+    if not d > 0.0:
+        return "covariance not positive definite"
+    l32 = (a32 - l30 * l20 - l31 * l21) / math.sqrt(d)
+    d = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    if not d > 0.0:
+        return "covariance not positive definite"
+    if min(a00, a11) < _MIN_POSITION_VARIANCE:
         return "covariance collapsed"
-    if rows[0][0] + rows[1][1] > max_position_sigma**2:
+    if a00 + a11 > max_position_sigma**2:
         return "covariance exploded"
     return None
