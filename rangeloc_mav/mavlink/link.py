@@ -1,14 +1,24 @@
 """One MAVLink link: transport + codec + tlog + peer locking, dispatching to a callback.
 
-Received messages go to on_message(msg, link) synchronously, inside the transport's read
-callback: there is no receive queue in this process. The only buffer is the kernel's
-socket (UDP: SO_RCVBUF, asked for 1 MiB) or tty buffer. If the consumer falls behind for
-long, the kernel drops whole datagrams without looking at them, so a priority "drop old
-telemetry first" cannot be done here; what protects ranges instead:
-  - the ranging radio should be its own link (its own socket and buffer), so autopilot
-    telemetry cannot crowd it out;
-  - dispatch is cheap: decode + filter runs well above the 5,000 msg/s load target
-    (see the throughput test); the consumer must stay cheap too (no awaits, no I/O).
+Receive path: the transport's read callback only appends the datagram (bytes + address) to a
+bounded inbox and schedules one drain with loop.call_soon (none if one is pending); the drain,
+in the next loop iteration, decodes and dispatches everything waiting in one go. A datagram that
+arrives alone is therefore handled one iteration later, a few microseconds.
+
+Overload ("drop old telemetry first, never ranges or commands"): asyncio reads one datagram per
+loop iteration, so an inbox fed only by it would never fill and the kernel, which drops whole
+datagrams unread, would still decide. The UDP read callback therefore empties the socket (up to
+inbox_hard_max reads per wake) into the inbox. When more than inbox_max datagrams (or
+inbox_max_bytes) wait, the oldest non-priority datagrams are dropped, unparsed, until within the
+bound (stats.telemetry_dropped). Priority is read from the frame headers only (msgid at bytes
+7..9, MAVLink 1 byte 5; every frame of the datagram is looked at): a datagram holding any
+DISTANCE_SENSOR (from any sender), HEARTBEAT, COMMAND_ACK or STATUSTEXT is never dropped by that
+rule. Priority datagrams alone can exceed the bound up to inbox_hard_max / inbox_hard_max_bytes;
+beyond that the oldest of them go (stats.priority_dropped), so memory stays bounded under a flood
+of ranges too. Datagrams from a stray address (see below) never count as priority.
+Stream links (tcp, serial) go through the same inbox and drain but are never trimmed: a chunk
+boundary can split a frame, so a chunk cannot be dropped without corrupting the next frame; TCP
+is lossless and flow-controlled (the sender waits), a serial line is slower than decoding.
 Sends never block: a transport whose write buffer is over 64 KiB drops the frame (counted
 in stats.send_dropped); that only happens when the link is wedged anyway.
 
@@ -24,8 +34,12 @@ goes to the first sender whose datagram holds any valid message.
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import os
+import socket
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,11 +48,131 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.mavlink.codec import MavCodec
 from rangeloc_mav.mavlink.tlog import LINK_SENT, TlogWriter
-from rangeloc_mav.mavlink.transport import LinkUrl, Transport, make_transport, parse_url
+from rangeloc_mav.mavlink.transport import LinkUrl, Transport, UdpTransport, make_transport, parse_url
 
 log = logging.getLogger("rangeloc_mav.mavlink")
 
 OnMessage = Callable[[Any, "MavlinkLink"], None]
+
+# Never dropped by the inbox's bound: ranges, and what the supervisor and operator rely on.
+PRIORITY_MSG_IDS: frozenset[int] = frozenset({
+    mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink2.MAVLINK_MSG_ID_COMMAND_ACK,
+    mavlink2.MAVLINK_MSG_ID_STATUSTEXT,
+})
+INBOX_MAX = 256  # datagrams waiting before the oldest telemetry is dropped
+INBOX_MAX_BYTES = 256 * 1024
+INBOX_HARD_MAX = 1024  # absolute cap, priority datagrams included
+INBOX_HARD_MAX_BYTES = 1024 * 1024
+_RECV_SIZE = 65536  # larger than any UDP payload
+
+
+def is_priority(data: bytes) -> bool:
+    """True when any MAVLink frame in data is a priority message.
+
+    Headers only (no CRC, no decode): this runs on every waiting datagram under overload. Junk
+    between frames is skipped to the next start marker, as the codec does; a garbage datagram
+    may thus look like priority, which only means it is decoded (and rejected) rather than dropped.
+    """
+    n = len(data)
+    i = 0
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD:
+            if i + 10 > n:
+                return False
+            if (data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16) in PRIORITY_MSG_IDS:
+                return True
+            i += 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif magic == 0xFE:
+            if i + 6 > n:
+                return False
+            if data[i + 5] in PRIORITY_MSG_IDS:
+                return True
+            i += 8 + data[i + 1]
+        else:
+            j2, j1 = data.find(b"\xfd", i), data.find(b"\xfe", i)
+            if j2 < 0 and j1 < 0:
+                return False
+            i = j1 if j2 < 0 else j2 if j1 < 0 else min(j1, j2)
+    return False
+
+
+class Inbox:
+    """The receive backlog: (data, addr) in arrival order, trimmed by the priority rule. No I/O.
+
+    trim(): while more than max_datagrams or max_bytes wait, the oldest datagrams that keep()
+    says are not priority are dropped; priority ones stay, up to hard_max_datagrams /
+    hard_max_bytes, beyond which the oldest priority ones go too.
+    """
+
+    def __init__(
+        self,
+        max_datagrams: int = INBOX_MAX,
+        max_bytes: int = INBOX_MAX_BYTES,
+        hard_max_datagrams: int = INBOX_HARD_MAX,
+        hard_max_bytes: int = INBOX_HARD_MAX_BYTES,
+        keep: Callable[[bytes, Any], bool] = lambda data, _addr: is_priority(data),
+    ) -> None:
+        if not 0 < max_datagrams <= hard_max_datagrams or not 0 < max_bytes <= hard_max_bytes:
+            raise ValueError("inbox bounds: need 0 < max <= hard max (datagrams and bytes)")
+        self.max_datagrams = max_datagrams
+        self.max_bytes = max_bytes
+        self.hard_max_datagrams = hard_max_datagrams
+        self.hard_max_bytes = hard_max_bytes
+        self.keep = keep
+        self.bytes = 0
+        self._q: deque[tuple[bytes, Any]] = deque()
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+    def push(self, data: bytes, addr: Any) -> bool:
+        """Append; True when the hard limit is passed (the caller must trim now)."""
+        self._q.append((data, addr))
+        self.bytes += len(data)
+        return len(self._q) > self.hard_max_datagrams or self.bytes > self.hard_max_bytes
+
+    @property
+    def over_bound(self) -> bool:
+        return len(self._q) > self.max_datagrams or self.bytes > self.max_bytes
+
+    def trim(self) -> tuple[int, int]:
+        """Apply the rule; return (non-priority dropped, priority dropped)."""
+        q = self._q
+        excess_n = len(q) - self.max_datagrams
+        excess_b = self.bytes - self.max_bytes
+        if excess_n <= 0 and excess_b <= 0:
+            return 0, 0
+        keep = self.keep
+        kept: deque[tuple[bytes, Any]] = deque()
+        dropped = 0
+        for item in q:  # oldest first; headers are only peeked while something must go
+            if (excess_n > 0 or excess_b > 0) and not keep(*item):
+                excess_n -= 1
+                excess_b -= len(item[0])
+                self.bytes -= len(item[0])
+                dropped += 1
+            else:
+                kept.append(item)
+        # Still over the hard limit: everything left is priority (bound <= hard limit).
+        prio_dropped = 0
+        while len(kept) > self.hard_max_datagrams or self.bytes > self.hard_max_bytes:
+            self.bytes -= len(kept.popleft()[0])
+            prio_dropped += 1
+        self._q = kept
+        return dropped, prio_dropped
+
+    def take(self) -> deque[tuple[bytes, Any]]:
+        """Everything waiting, oldest first; the inbox is empty afterwards."""
+        q, self._q = self._q, deque()
+        self.bytes = 0
+        return q
+
+    def clear(self) -> None:
+        self._q.clear()
+        self.bytes = 0
 
 
 @dataclass
@@ -50,6 +184,9 @@ class LinkStats:
     stray: int = 0  # datagrams from other senders after the lock
     before_lock: int = 0  # datagrams before the peer was known (no autopilot heartbeat in them)
     callback_errors: int = 0
+    telemetry_dropped: int = 0  # non-priority datagrams dropped unparsed by the inbox's bound
+    priority_dropped: int = 0  # priority datagrams dropped at the inbox's hard limit
+    inbox_peak: int = 0  # most datagrams seen waiting by a drain
     bad: dict[str, int] = field(default_factory=dict)  # the codec's dropped frames by reason
 
     def as_dict(self) -> dict[str, Any]:
@@ -69,6 +206,10 @@ class MavlinkLink:
         expect_system: int | None = 1,
         name: str = "autopilot",
         relock_after_s: float | None = None,
+        inbox_max: int = INBOX_MAX,
+        inbox_max_bytes: int = INBOX_MAX_BYTES,
+        inbox_hard_max: int = INBOX_HARD_MAX,
+        inbox_hard_max_bytes: int = INBOX_HARD_MAX_BYTES,
     ) -> None:
         self.url = url if isinstance(url, LinkUrl) else parse_url(url)
         self.codec = codec
@@ -82,18 +223,41 @@ class MavlinkLink:
         self.last_heartbeat_time: float | None = None  # monotonic, autopilot heartbeat
         self.last_receive_time: float | None = None  # monotonic, any valid message from the peer
         self._peer_time: float = 0.0
-        self._transport: Transport = make_transport(self.url, self._on_data, self._on_lost)
+        self._inbox = Inbox(inbox_max, inbox_max_bytes, inbox_hard_max, inbox_hard_max_bytes, self._keeps)
+        self._drain_handle: asyncio.Handle | None = None
+        self._rx_loop: asyncio.AbstractEventLoop | None = None
+        self._rx_sock: socket.socket | None = None  # a dup of the UDP socket, to empty it per wake
+        self._rx_buf = bytearray(_RECV_SIZE)
+        self._transport: Transport = make_transport(self.url, self._receive, self._on_lost)
         self._locks_peer = self.url.kind == "udpin"
 
     # --- public -------------------------------------------------------------------------------
 
     async def open(self) -> None:
         """Bind / connect. UDP bind errors raise LinkError naming the URL; streams retry."""
+        self._rx_loop = asyncio.get_running_loop()
         await self._transport.open()
+        tr = self._transport
+        # asyncio reads one datagram per loop iteration; to let the inbox (not the kernel) decide
+        # what is dropped, the read callback empties the socket through this duplicate. The
+        # asyncio transport is reached through UdpTransport's attribute (transport.py has no
+        # public accessor for the socket).
+        aio = getattr(tr, "_transport", None) if isinstance(tr, UdpTransport) else None
+        if aio is not None:
+            sock = aio.get_extra_info("socket")
+            self._rx_sock = socket.socket(sock.family, sock.type, fileno=os.dup(sock.fileno()))
+            self._rx_sock.setblocking(False)
         log.info("%s link on %s", self.name, self.url)
 
     def close(self) -> None:
         self._transport.close()
+        if self._drain_handle is not None:
+            self._drain_handle.cancel()
+            self._drain_handle = None
+        self._inbox.clear()
+        if self._rx_sock is not None:
+            self._rx_sock.close()
+            self._rx_sock = None
 
     @property
     def peer(self) -> Any:
@@ -127,7 +291,72 @@ class MavlinkLink:
 
     # --- receive ------------------------------------------------------------------------------
 
+    @property
+    def inbox(self) -> Inbox:
+        return self._inbox
+
+    def _receive(self, data: bytes, addr: Any) -> None:
+        """The transport's read callback: queue only, decode later (one drain per iteration)."""
+        if self._inbox.push(data, addr):
+            self._trim()
+        if self._rx_sock is not None:
+            self._read_more(self._rx_sock)
+        if self._drain_handle is None and self._rx_loop is not None:
+            self._drain_handle = self._rx_loop.call_soon(self._drain)
+
+    def _read_more(self, sock: socket.socket) -> None:
+        """Move what the kernel holds into the inbox (bounded per wake so reads cannot starve the loop)."""
+        inbox, buf = self._inbox, self._rx_buf
+        view = memoryview(buf)
+        for _ in range(inbox.hard_max_datagrams):
+            try:
+                n, addr = sock.recvfrom_into(buf)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # ICMP port unreachable and friends, as asyncio's error_received counts
+                tr = self._transport
+                if isinstance(tr, UdpTransport):
+                    tr.send_errors += 1
+                return
+            if inbox.push(bytes(view[:n]), addr):
+                self._trim()
+
+    def _trim(self) -> None:
+        if self._transport.stream:  # chunks of a byte stream cannot be dropped (see module doc)
+            return
+        dropped, prio = self._inbox.trim()
+        st = self._stats
+        st.telemetry_dropped += dropped
+        if prio:
+            if st.priority_dropped == 0:
+                log.warning("%s link: receive inbox full of priority datagrams; dropping the oldest",
+                            self.name)
+            st.priority_dropped += prio
+
+    def _keeps(self, data: bytes, addr: Any) -> bool:
+        """Priority for the inbox: never for a stray sender, whose datagrams are dropped anyway."""
+        peer = self._transport.peer
+        if self._locks_peer and peer is not None and addr != peer and not self._may_relock():
+            return False
+        return is_priority(data)
+
+    def _drain(self) -> None:
+        self._drain_handle = None
+        inbox = self._inbox
+        st = self._stats
+        if len(inbox) > st.inbox_peak:
+            st.inbox_peak = len(inbox)
+        if inbox.over_bound:
+            self._trim()
+        for data, addr in inbox.take():
+            try:
+                self._on_data(data, addr)
+            except Exception:  # never lose the rest of the batch (on_message errors are caught inside)
+                st.callback_errors += 1
+                log.exception("%s link: receive failed", self.name)
+
     def _on_data(self, data: bytes, addr: Any) -> None:
+        """One datagram (or stream chunk) from the inbox: peer lock, decode, tlog, dispatch."""
         tr = self._transport
         if self._locks_peer and tr.peer is not None and addr != tr.peer and not self._may_relock():
             self._stats.stray += 1
@@ -180,4 +409,8 @@ class MavlinkLink:
                 and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID)
 
     def _on_lost(self, exc: BaseException | None) -> None:
+        # The old connection's chunks go through the codec before its partial frame is forgotten.
+        if self._drain_handle is not None:
+            self._drain_handle.cancel()
+            self._drain()
         self.codec.reset_stream()
