@@ -28,4 +28,7 @@ faults:
 estimator:
   q: 0.05
   init: {mode: ring, ring_velocity_sigma: 3.0}  # the target moves at 2-3 m/s; 10 m/s hypotheses outrun an 8 m/s vehicle
-guidance: {speed: 8, max_turn_rate: 0.5, period: 0.1}
+# A slow vehicle flies the range-band law (docs/band.md, issue 11): the paper's one-step law never
+# closes range and drifts away after the manoeuvre (50 runs, seed 0: final RMSE 54 m, 27 runs > 10 m;
+# band 1.4 m, worst 6 m). `compare --strategies analytic,band` still flies both.
+guidance: {strategy: band, speed: 8, max_turn_rate: 0.5, period: 0.1, standoff_min: 15, range_max: 40}
