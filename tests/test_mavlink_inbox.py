@@ -194,7 +194,9 @@ def test_blocked_loop_delivers_every_range_and_drops_old_telemetry() -> None:
         # Telemetry was dropped by the rule, counted, and the kernel dropped nothing.
         assert st.telemetry_dropped >= n_tel // 2
         assert len(tel) + st.telemetry_dropped == n_tel
-        assert tel == sorted(tel) and tel[-1] == n_tel - 1 and 0 not in tel  # oldest went, newest stayed
+        # Oldest first: #0 is handled alone before the backlog is seen (the drain reads the socket
+        # after processing); #1 is then the oldest waiting and goes; the newest stays.
+        assert tel == sorted(tel) and tel[-1] == n_tel - 1 and 1 not in tel
         assert st.inbox_peak <= HARD  # memory bounded: never more than the hard cap waiting
 
     run(main())

@@ -7,15 +7,16 @@ arrives alone is therefore handled one iteration later, a few microseconds.
 
 Overload ("drop old telemetry first, never ranges or commands"): asyncio reads one datagram per
 loop iteration, so an inbox fed only by it would never fill and the kernel, which drops whole
-datagrams unread, would still decide. The UDP read callback therefore empties the socket (up to
-inbox_hard_max reads per wake) into the inbox. When more than inbox_max datagrams (or
-inbox_max_bytes) wait, the oldest non-priority datagrams are dropped, unparsed, until within the
-bound (stats.telemetry_dropped). Priority is read from the frame headers only (msgid at bytes
-7..9, MAVLink 1 byte 5; every frame of the datagram is looked at): a datagram holding any
-DISTANCE_SENSOR (from any sender), HEARTBEAT, COMMAND_ACK or STATUSTEXT is never dropped by that
-rule. Priority datagrams alone can exceed the bound up to inbox_hard_max / inbox_hard_max_bytes;
-beyond that the oldest of them go (stats.priority_dropped), so memory stays bounded under a flood
-of ranges too. Datagrams from a stray address (see below) never count as priority.
+datagrams unread, would still decide. The drain therefore empties the UDP socket into the inbox
+after processing (up to inbox_hard_max reads, then one more drain is scheduled). When more than
+inbox_max datagrams (or inbox_max_bytes) wait, the oldest non-priority datagrams are dropped,
+unparsed, until within the bound (stats.telemetry_dropped). Priority is read from the frame
+headers only (msgid at bytes 7..9, MAVLink 1 byte 5; every frame of the datagram is looked at):
+a datagram holding any DISTANCE_SENSOR (from any sender), HEARTBEAT, COMMAND_ACK or STATUSTEXT
+is never dropped by that rule. Priority datagrams alone can exceed the bound up to
+inbox_hard_max / inbox_hard_max_bytes; beyond that the oldest of them go
+(stats.priority_dropped), so memory stays bounded under a flood of ranges too. Datagrams from a
+stray address (see below) never count as priority.
 Stream links (tcp, serial) go through the same inbox and drain but are never trimmed: a chunk
 boundary can split a frame, so a chunk cannot be dropped without corrupting the next frame; TCP
 is lossless and flow-controlled (the sender waits), a serial line is slower than decoding.
@@ -239,7 +240,7 @@ class MavlinkLink:
         await self._transport.open()
         tr = self._transport
         # asyncio reads one datagram per loop iteration; to let the inbox (not the kernel) decide
-        # what is dropped, the read callback empties the socket through this duplicate. The
+        # what is dropped, the drain empties the socket through this duplicate. The
         # asyncio transport is reached through UdpTransport's attribute (transport.py has no
         # public accessor for the socket).
         aio = getattr(tr, "_transport", None) if isinstance(tr, UdpTransport) else None
@@ -299,13 +300,11 @@ class MavlinkLink:
         """The transport's read callback: queue only, decode later (one drain per iteration)."""
         if self._inbox.push(data, addr):
             self._trim()
-        if self._rx_sock is not None:
-            self._read_more(self._rx_sock)
         if self._drain_handle is None and self._rx_loop is not None:
             self._drain_handle = self._rx_loop.call_soon(self._drain)
 
     def _read_more(self, sock: socket.socket) -> None:
-        """Move what the kernel holds into the inbox (bounded per wake so reads cannot starve the loop)."""
+        """Move what the kernel holds into the inbox (bounded per drain so reads cannot starve the loop)."""
         inbox, buf = self._inbox, self._rx_buf
         view = memoryview(buf)
         for _ in range(inbox.hard_max_datagrams):
@@ -354,6 +353,13 @@ class MavlinkLink:
             except Exception:  # never lose the rest of the batch (on_message errors are caught inside)
                 st.callback_errors += 1
                 log.exception("%s link: receive failed", self.name)
+        # What arrived meanwhile is read after processing, not before: a lone range pays no
+        # extra syscall, and a backlog still reaches the inbox (and its rule) before it is decoded.
+        sock = self._rx_sock
+        if sock is not None:
+            self._read_more(sock)
+            if len(inbox) and self._drain_handle is None and self._rx_loop is not None:
+                self._drain_handle = self._rx_loop.call_soon(self._drain)
 
     def _on_data(self, data: bytes, addr: Any) -> None:
         """One datagram (or stream chunk) from the inbox: peer lock, decode, tlog, dispatch."""
