@@ -7,7 +7,9 @@ Prints three figures on the same ranges (observer on a 40 m circle around the ta
   health check (RangeEKF.health, asked twice per step, cached);
 - TargetTracker.process end to end with the default EstimatorConfig and a prior start, after its
   batch window (steady state: check_range, predict, gate, update, health, the Estimate it returns),
-  and the same for the first 5 s (the batch Gauss-Newton start runs on every range there).
+  and the same for the first 5 s (the batch Gauss-Newton start runs on every range there);
+- TargetTracker.process with a `ring` start while the ring bank runs (24 hypotheses from the first
+  range, pruned as the weights separate, until the bank collapses to one EKF).
 Run: /work/venv/bin/python benchmarks/bench_ekf.py
 """
 
@@ -22,6 +24,7 @@ from rangeloc_mav.config import EstimatorConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker
+from rangeloc_mav.evaluation.bench_ekf import DT as DT_S
 from rangeloc_mav.evaluation.bench_ekf import (
     EKF_GOAL_US,
     REPEATS,
@@ -81,6 +84,41 @@ def bench_tracker(repeats: int = REPEATS, steps: int = STEPS, window: bool = Fal
     return statistics.median(runs)
 
 
+def bench_ring_bank(repeats: int = REPEATS) -> tuple[float, float, float, int]:
+    """TargetTracker.process with the default config and a `ring` start, timed per call while the
+    ring bank runs (the observer flies straight for 3 s, so the bank keeps its mirror hypotheses,
+    then the 40 m circle). Returns (median over repeats of the mean us per call, the median
+    repeat's p99 us, mean hypotheses per call, calls in the bank phase)."""
+    _t, obs, _z = _scenario(STEPS)
+    straight = 30
+    # 3 s straight at 10 m/s ending where the circle starts, then the circle
+    pre = [(40.0, -10.0 * (straight - k) * DT_S) for k in range(straight)]
+    observers = pre + [(float(a), float(b)) for a, b in obs]
+    noise = np.random.default_rng(2).normal(0.0, SIGMA, len(observers))
+    ms = [RangeMeasurement(k * DT_S, float(np.hypot(*o)) + float(e))
+          for k, (o, e) in enumerate(zip(observers, noise, strict=True))]
+    cfg = EstimatorConfig(q=Q)
+    means, p99s, sizes, calls = [], [], [], 0
+    for _ in range(repeats):
+        tr = TargetTracker(cfg)
+        tr.process(ms[0], observers[0])
+        times, n_hyp = [], []
+        for m, o in zip(ms[1:], observers[1:], strict=True):
+            if tr.mode != "ring":
+                break
+            n_hyp.append(len(tr.bank))
+            t0 = time.perf_counter()
+            tr.process(m, o)
+            times.append(time.perf_counter() - t0)
+        us = np.array(times) * 1e6
+        means.append(float(us.mean()))
+        p99s.append(float(np.percentile(us, 99)))
+        sizes.append(float(np.mean(n_hyp)))
+        calls = len(times)
+    i = int(np.argsort(means)[len(means) // 2])
+    return means[i], p99s[i], sizes[i], calls
+
+
 def main() -> None:
     plain = bench_range_ekf()
     default = bench_default_ekf()
@@ -91,6 +129,9 @@ def main() -> None:
     print(f"TargetTracker.process, default config, after the batch window: {tracker:.1f} us/step "
           f"(goal <= {EKF_GOAL_US:.0f}: {'met' if tracker <= EKF_GOAL_US else 'MISSED'})")
     print(f"TargetTracker.process during the 5 s batch start: {bench_tracker(window=True):.1f} us/step")
+    mean, p99, hyp, calls = bench_ring_bank()
+    print(f"TargetTracker.process while the ring bank runs (ring start): {mean:.0f} us/step mean, "
+          f"p99 {p99:.0f} us ({calls} ranges until the collapse, {hyp:.1f} hypotheses on average)")
 
 
 if __name__ == "__main__":

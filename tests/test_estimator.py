@@ -17,6 +17,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
+from rangeloc_mav.estimation.initiator import RingBank
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
 from rangeloc_mav.guidance import optimal_heading
@@ -510,6 +511,109 @@ def test_straight_path_keeps_the_mirror_alive() -> None:
     assert abs(est_range - math.hypot(*(np.array(obs) - tgt))) < 3.0
     assert abs(e.position[1]) > 20.0
     assert not e.converged  # the mixture covariance carries the other modes
+
+
+class _ReferenceBank:
+    """The ring bank as a list of RangeEKF objects, one predict / innovation / update per
+    hypothesis (the code RingBank had before it was vectorised): the reference it must match."""
+
+    def __init__(self, cfg: EstimatorConfig, z: float, sigma: float, t: float,
+                 obs: tuple[float, float]) -> None:
+        n = cfg.init.ring_hypotheses
+        sigma_t = cfg.init.ring_spacing_sigma * 2.0 * math.pi * z / n
+        self.filters = []
+        for i in range(n):
+            th = 2.0 * math.pi * i / n
+            u = np.array([math.cos(th), math.sin(th)])
+            tn = np.array([-u[1], u[0]])
+            p0 = np.zeros((4, 4))
+            p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(tn, tn)
+            p0[2, 2] = p0[3, 3] = cfg.init.ring_velocity_sigma**2
+            x0 = np.array([obs[0] + z * u[0], obs[1] + z * u[1], 0.0, 0.0])
+            self.filters.append(RangeEKF(x0, p0, t, cfg.q, False, cfg.iterations))
+        self.logw = np.full(n, -math.log(n))
+        self.prune = math.log(cfg.init.ring_prune_weight)
+
+    def process(self, z: float, sigma: float, obs: tuple[float, float], t: float,
+                gate: float) -> tuple[bool, float]:
+        for f in self.filters:
+            f.predict(t)
+        nis = np.array([f.innovation(z, sigma, obs)[2] for f in self.filters])
+        best_nis = float(np.nanmin(nis)) if np.isfinite(nis).any() else math.inf
+        if not best_nis <= gate:
+            return False, best_nis
+        loglik = np.array([f.update(z, sigma, obs)[2] for f in self.filters])
+        logw = self.logw + loglik
+        logw -= logw.max()
+        logw -= math.log(np.exp(logw).sum())
+        keep = logw >= self.prune
+        keep[int(np.argmax(logw))] = True
+        self.filters = [f for f, k in zip(self.filters, keep, strict=True) if k]
+        logw = logw[keep]
+        self.logw = logw - math.log(np.exp(logw).sum())
+        return True, best_nis
+
+    def estimate(self, t: float, best: int) -> tuple[np.ndarray, np.ndarray]:
+        w = np.exp(self.logw)
+        states = [f.predicted(t) for f in self.filters]
+        xb = states[best][0]
+        p = np.zeros((4, 4))
+        for wi, (x, pi) in zip(w, states, strict=True):
+            d = x - xb
+            p += wi * (pi + np.outer(d, d))
+        return xb, 0.5 * (p + p.T)
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) -> None:
+    """RingBank runs all hypotheses as (N, 4) / (N, 4, 4) arrays; on the same ranges (a straight leg,
+    then a turn; an outlier every 25th range that every hypothesis gates out; uneven dt) it must give
+    the states, covariances, weights, pruning, NIS and estimate of one RangeEKF per hypothesis; once
+    the observer sits exactly on a hypothesis (h = 0: no update, weight -> 0)."""
+    cfg = EstimatorConfig(q=0.05, iterations=iterations)
+    gate = chi2_1_quantile(cfg.gate_probability)
+    rng = np.random.default_rng(5)
+    tgt, vt = np.array([30.0, 45.0]), np.array([1.5, -0.8])
+    obs = np.array([0.0, 0.0])
+    z0 = math.hypot(*(obs - tgt))
+    new = RingBank(cfg, z0, 1.0, 0.0, (0.0, 0.0))
+    ref = _ReferenceBank(cfg, z0, 1.0, 0.0, (0.0, 0.0))
+    t, heading, sizes, rejected = 0.0, 0.0, set(), 0
+    for k in range(1, 150):
+        dt = 0.1 if k % 7 else 0.25
+        t += dt
+        heading += (0.0 if k < 40 else 0.6) * dt
+        obs = obs + 10.0 * dt * np.array([math.cos(heading), math.sin(heading)])
+        if k == 1:  # the observer exactly on hypothesis 0 (velocity 0): h = 0, its update is skipped
+            obs = new.x[0, :2].copy()
+        tgt = tgt + vt * dt
+        z = math.hypot(*(obs - tgt)) + rng.normal(0.0, 1.0) + (80.0 if k % 25 == 0 else 0.0)
+        o = (float(obs[0]), float(obs[1]))
+        a = new.process(z, 1.0, o, t, gate)
+        b = ref.process(z, 1.0, o, t, gate)
+        assert a[0] == b[0] and a[1] == pytest.approx(b[1], rel=1e-9, abs=1e-9)
+        rejected += not a[0]
+        assert len(new) == len(ref.filters)
+        sizes.add(len(new))
+        np.testing.assert_allclose(new.x, [f.x for f in ref.filters], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(new.P, [f.P for f in ref.filters], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(new.logw, ref.logw, rtol=1e-9, atol=1e-9)
+        # the best hypothesis: a mirror pair has equal weights (to rounding) on the straight leg, so
+        # either may be the argmax; it must be one of the heaviest, and the estimate the same about it
+        best_i = new.best_index()
+        assert ref.logw[best_i] >= ref.logw.max() - 1e-9
+        for te in (t, t + 0.3):
+            xe, pe = new.estimate(te)
+            xr, pr = ref.estimate(te, best_i)
+            np.testing.assert_allclose(xe, xr, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(pe, pr, rtol=1e-9, atol=1e-9)
+        best = new.best()
+        assert best.health(1e4) == ref.filters[best_i].health(1e4) == new.health(1e4)
+        np.testing.assert_array_equal(best.x, new.x[best_i])  # the bank's own numbers
+        np.testing.assert_array_equal(best.P, new.P[best_i])
+        assert best.time_s == t and not best.second_order
+    assert rejected >= 4  # the outliers were gated
+    assert len(sizes) > 3 and min(sizes) < 24  # pruning happened, in steps: the masks were exercised
 
 
 def test_tracker_update_is_frozen() -> None:

@@ -29,7 +29,9 @@ import math
 import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig, InitConfig
-from rangeloc_mav.estimation.ekf import RangeEKF
+from rangeloc_mav.estimation.ekf import _LN_2PI, RangeEKF, _health, process_noise, transition
+
+_EYE4 = np.eye(4)
 
 
 def prior_filter(
@@ -101,7 +103,15 @@ class PathSpread:
 
 
 class RingBank:
-    """A weighted bank of RangeEKFs spread around the first range ring."""
+    """A weighted bank of first-order EKFs spread around the first range ring, held as arrays.
+
+    Hypothesis i is row i of `x` (N, 4) and `P` (N, 4, 4); every range predicts, gates, updates
+    and reweights all of them in one pass of numpy array operations. The equations are those of
+    RangeEKF (estimation/ekf.py, first order: (1)-(12), iterated (13)-(16) when `iterations` > 1),
+    applied row by row; tests/test_estimator.py runs a bank of RangeEKF objects on the same ranges
+    and checks states, covariances and weights agree to 1e-9. One pass over 24 hypotheses costs
+    about what one RangeEKF step costs (numpy's per-call overhead, not the arithmetic, dominates).
+    """
 
     def __init__(
         self, config: EstimatorConfig, range_m: float, sigma: float, time_s: float,
@@ -111,18 +121,21 @@ class RingBank:
         n = init.ring_hypotheses
         sigma_t = init.ring_spacing_sigma * 2.0 * math.pi * range_m / n  # tangential, m
         sigma_v = init.ring_velocity_sigma
-        self.filters: list[RangeEKF] = []
-        for i in range(n):
+        x = np.zeros((n, 4))
+        p = np.zeros((n, 4, 4))
+        for i in range(n):  # once per start; written as RangeEKF hypotheses were, to the last bit
             th = 2.0 * math.pi * i / n
             u = np.array([math.cos(th), math.sin(th)])  # observer -> hypothesis
             t = np.array([-u[1], u[0]])
-            p0 = np.zeros((4, 4))
-            p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
-            p0[2, 2] = p0[3, 3] = sigma_v**2
-            x0 = np.array([observer[0] + range_m * u[0], observer[1] + range_m * u[1], 0.0, 0.0])
-            # plain first-order hypotheses: the bank's spread, not a curvature term, covers the ring
-            # (with the second-order terms the weights separate the hypotheses more slowly)
-            self.filters.append(RangeEKF(x0, p0, time_s, config.q, False, config.iterations))
+            p[i, :2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
+            x[i, :2] = observer[0] + range_m * u[0], observer[1] + range_m * u[1]
+        p[:, 2, 2] = p[:, 3, 3] = sigma_v**2
+        self.x = x
+        self.P = p
+        # plain first-order hypotheses: the bank's spread, not a curvature term, covers the ring
+        # (with the second-order terms the weights separate the hypotheses more slowly)
+        self.q = float(config.q)
+        self.iterations = int(config.iterations)
         self._second_order = config.second_order
         self.logw = np.full(n, -math.log(n))
         self.time_s = float(time_s)
@@ -132,48 +145,174 @@ class RingBank:
         self._collapse = init.ring_collapse_weight
         self._min_dev = init.ring_min_path_deviation
         self._min_turn = init.ring_min_turn
+        self._health: tuple[np.ndarray, float, str | None] | None = None
 
     def __len__(self) -> int:
-        return len(self.filters)
+        return int(self.x.shape[0])
 
     @property
     def weights(self) -> np.ndarray:
         return np.exp(self.logw)
+
+    # --- the filter, all hypotheses at once ---------------------------------------------------
+
+    def _predicted(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Eqs. (1)-(4) for every hypothesis over dt = time_s - self.time_s (> 0)."""
+        dt = time_s - self.time_s
+        f = transition(dt)  # (1)
+        x = self.x @ f.T  # (3), row-wise F x
+        p = f @ self.P @ f.T + process_noise(self.q, dt)  # (4)
+        return x, p
+
+    def _linearised(
+        self, z: float, sigma: float, observer: tuple[float, float]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Eqs. (5)-(8) at every hypothesis' current state: (h, H_n, H_e, S, y, NIS); NaN/inf where
+        h = 0 (the caller masks those)."""
+        x, p = self.x, self.P
+        dn, de = x[:, 0] - observer[0], x[:, 1] - observer[1]
+        h = np.hypot(dn, de)  # (5)
+        r = sigma * sigma
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hn, he = dn / h, de / h
+            s = hn * hn * p[:, 0, 0] + 2.0 * hn * he * p[:, 0, 1] + he * he * p[:, 1, 1] + r  # (7)
+            y = z - h  # (6)
+            nis = y * y / s  # (8)
+        return h, hn, he, s, y, nis
+
+    def _update(
+        self, z: float, sigma: float, observer: tuple[float, float],
+        lin: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Eqs. (9)-(12) (and (13)-(16) when iterated) on every hypothesis, ungated, in place, from
+        `_linearised` at the predicted state. Returns (NIS, log-likelihood) per hypothesis; a
+        hypothesis on top of the observer (h < 1e-9) keeps its state and gets NIS inf,
+        log-likelihood -inf, as RangeEKF.update does."""
+        x, p = self.x, self.P
+        r = sigma * sigma
+        hr, hn, he, s, y, nis = lin
+        ok = hr >= 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            loglik = -0.5 * (nis + _LN_2PI + np.log(s))  # (12)
+        use = ok & (nis <= math.inf)  # a NaN NIS leaves the hypothesis alone too
+        if not ok.all():
+            nis = np.where(ok, nis, math.inf)
+            loglik = np.where(ok, loglik, -math.inf)
+        if not use.all():
+            hn, he, s, y = hn[use], he[use], s[use], y[use]
+            xs, ps = x[use], p[use]
+        else:
+            xs, ps = x, p
+        m = xs.shape[0]
+        hrow = np.zeros((m, 4))
+        hrow[:, 0], hrow[:, 1] = hn, he  # H, (5)
+        pht = ps[:, :, 0] * hn[:, None] + ps[:, :, 1] * he[:, None]  # P- H^T
+        k = pht / s[:, None]  # (9)
+        xi = xs + k * y[:, None]  # (10); (15) with i = 0
+        if self.iterations > 1:
+            xi, k, hrow = self._iterate(z, r, sigma, observer, xs, ps, xi, k, hrow)
+        ikh = _EYE4 - k[:, :, None] * hrow[:, None, :]
+        kk = k[:, :, None] * k[:, None, :]
+        pn = ikh @ ps @ ikh.transpose(0, 2, 1) + r * kk  # (11) Joseph form
+        if m == x.shape[0]:
+            self.x, self.P = xi, pn
+        else:
+            xn, pnn = x.copy(), p.copy()
+            xn[use], pnn[use] = xi, pn
+            self.x, self.P = xn, pnn
+        return nis, loglik
+
+    def _iterate(
+        self, z: float, r: float, sigma: float, observer: tuple[float, float], x: np.ndarray,
+        p: np.ndarray, xi: np.ndarray, k: np.ndarray, hrow: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Passes 2.. of RangeEKF.update's Gauss-Newton (13)-(15), from the first pass's x_1, K, H:
+        each hypothesis stops on its own (step below 1e-4 (1 + sigma), or an iterate on the
+        observer, which keeps the last K, H). Returns the final (x_i, K_i, H_i)."""
+        tol = 1e-4 * (1.0 + sigma)
+        active = (np.abs(xi[:, 0] - x[:, 0]) + np.abs(xi[:, 1] - x[:, 1])) >= tol
+        xi, k, hrow = xi.copy(), k.copy(), hrow.copy()
+        for _ in range(self.iterations - 1):
+            if not active.any():
+                break
+            dn, de = xi[:, 0] - observer[0], xi[:, 1] - observer[1]
+            hi = np.hypot(dn, de)  # (13) h(x_i)
+            active &= hi >= 1e-9
+            a = np.flatnonzero(active)
+            if a.size == 0:
+                break
+            hn, he = dn[a] / hi[a], de[a] / hi[a]
+            pa = p[a]
+            s = hn * hn * pa[:, 0, 0] + 2.0 * hn * he * pa[:, 0, 1] + he * he * pa[:, 1, 1] + r
+            y = z - hi[a] - (hn * (x[a, 0] - xi[a, 0]) + he * (x[a, 1] - xi[a, 1]))  # (14)
+            pht = pa[:, :, 0] * hn[:, None] + pa[:, :, 1] * he[:, None]
+            ka = pht / s[:, None]  # K_i = P- H_i^T / S_i
+            xn = x[a] + ka * y[:, None]  # (15)
+            step = np.abs(xn[:, 0] - xi[a, 0]) + np.abs(xn[:, 1] - xi[a, 1])
+            xi[a], k[a] = xn, ka
+            hrow[a, 0], hrow[a, 1] = hn, he
+            active[a] = step >= tol
+        return xi, k, hrow
 
     def process(
         self, z: float, sigma: float, observer: tuple[float, float], time_s: float, gate: float
     ) -> tuple[bool, float]:
         """Predict all hypotheses to time_s and, unless every one gates the range out, update and
         reweight them. Returns (accepted, smallest NIS)."""
-        for f in self.filters:
-            f.predict(time_s)
+        if time_s < self.time_s:
+            raise ValueError(f"cannot predict backwards (dt = {time_s - self.time_s} s)")
+        if time_s > self.time_s:
+            self.x, self.P = self._predicted(time_s)
         self.time_s = float(time_s)
-        nis = np.array([f.innovation(z, sigma, observer)[2] for f in self.filters])
+        lin = self._linearised(z, sigma, observer)
+        h, nis = lin[0], lin[5]
+        if (h < 1e-9).any():  # RangeEKF.innovation: on top of the hypothesis, S = inf, NIS 0
+            nis = np.where(h < 1e-9, 0.0, nis)
         best_nis = float(np.nanmin(nis)) if np.isfinite(nis).any() else math.inf
         if not best_nis <= gate:
             # no hypothesis explains it: an outlier (or a bank that is wrong, which the tracker's
             # consecutive-rejection rule handles); the weights are left alone
             return False, best_nis
         self.path.add(observer)
-        loglik = np.array([f.update(z, sigma, observer)[2] for f in self.filters])
+        _nis, loglik = self._update(z, sigma, observer, lin)
         logw = self.logw + loglik
         logw -= logw.max()
         logw -= math.log(np.exp(logw).sum())  # (re)normalise in log space: no underflow
         keep = logw >= self._prune
         keep[int(np.argmax(logw))] = True
-        self.filters = [f for f, k in zip(self.filters, keep, strict=True) if k]
-        logw = logw[keep]
+        if not keep.all():
+            self.x, self.P = self.x[keep], self.P[keep]
+            logw = logw[keep]
         self.logw = logw - math.log(np.exp(logw).sum())
         return True, best_nis
 
+    # --- what the tracker reads --------------------------------------------------------------
+
+    def best_index(self) -> int:
+        return int(np.argmax(self.logw))
+
     def best(self) -> RangeEKF:
-        return self.filters[int(np.argmax(self.logw))]
+        """The best hypothesis as a new RangeEKF (a copy: changing it does not change the bank)."""
+        i = self.best_index()
+        f = RangeEKF(self.x[i], self.P[i], self.time_s, self.q, False, self.iterations)
+        f.kf.x, f.kf.P = self.x[i].copy(), self.P[i].copy()  # exactly the bank's, not re-symmetrised
+        return f
+
+    def health(self, max_position_sigma: float) -> str | None:
+        """RangeEKF.health of the best hypothesis (cached per state: asked twice per range)."""
+        c = self._health
+        if c is not None and c[0] is self.P and c[1] == max_position_sigma:
+            return c[2]
+        i = self.best_index()
+        reason = _health(self.x[i], self.P[i], max_position_sigma)
+        self._health = (self.P, max_position_sigma, reason)
+        return reason
 
     def _near_best_mass(self) -> float:
         """Weight of the hypotheses within 3 sigma (of the difference) of the best one."""
-        b = self.best()
-        xs = np.array([f.x[:2] for f in self.filters]) - b.x[:2]
-        ps = np.array([f.P[:2, :2] for f in self.filters]) + b.P[:2, :2]
+        b = self.best_index()
+        xs = self.x[:, :2] - self.x[b, :2]
+        ps = self.P[:, :2, :2] + self.P[b, :2, :2]
         det = ps[:, 0, 0] * ps[:, 1, 1] - ps[:, 0, 1] ** 2
         dn, de = xs[:, 0], xs[:, 1]
         d2 = ps[:, 1, 1] * dn**2 - 2 * ps[:, 0, 1] * dn * de + ps[:, 0, 0] * de**2
@@ -199,12 +338,10 @@ class RingBank:
         of the other modes), optionally predicted to time_s without changing the bank."""
         w = self.weights
         if time_s is None or time_s <= self.time_s:
-            states = [(f.x, f.P) for f in self.filters]
+            xs, ps = self.x, self.P
         else:
-            states = [f.predicted(time_s) for f in self.filters]
-        xb = states[int(np.argmax(self.logw))][0]
-        p = np.zeros((4, 4))
-        for wi, (x, pi) in zip(w, states, strict=True):
-            d = x - xb
-            p += wi * (pi + np.outer(d, d))
+            xs, ps = self._predicted(time_s)
+        xb = xs[self.best_index()]
+        d = xs - xb
+        p = np.einsum("i,ijk->jk", w, ps) + (d.T * w) @ d
         return xb.copy(), 0.5 * (p + p.T)

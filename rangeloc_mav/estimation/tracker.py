@@ -120,7 +120,7 @@ class TargetTracker:
         if self._bank is not None:
             x, p = self._bank.estimate(time_s)
             t = self._bank.time_s
-            healthy = self._bank.best().health(self.config.max_position_sigma) is None
+            healthy = self._bank.health(self.config.max_position_sigma) is None
         elif self._ekf is not None:
             t = self._ekf.time_s
             if time_s is None or time_s <= t:
@@ -168,7 +168,7 @@ class TargetTracker:
 
         if self._bank is not None:
             ok, nis = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
-            health = self._bank.best().health(cfg.max_position_sigma) if ok else None
+            health = self._bank.health(cfg.max_position_sigma) if ok else None
         else:
             assert self._ekf is not None
             if self._shadow is not None and self._shadow_accepts(m, sigma, obs):
