@@ -35,7 +35,7 @@ from rangeloc_mav.estimation.ekf import predict_state
 class StartBatch:
     """The prior at t0 and the ranges accepted since; `solve` gives the MAP state at a time."""
 
-    __slots__ = ("_info0", "_o", "_t", "_w", "_z", "p0", "t0", "x0", "xmap")
+    __slots__ = ("_data", "_info0", "_n", "p0", "t0", "x0", "xmap")
 
     MAX_ITERATIONS = 5
 
@@ -45,19 +45,18 @@ class StartBatch:
         self._info0 = np.linalg.inv(self.p0)  # P0^-1 of (B3)
         self.t0 = float(t0)
         self.xmap = self.x0.copy()  # the last solution, at t0: the next solve starts here
-        self._t: list[float] = []
-        self._o: list[tuple[float, float]] = []
-        self._z: list[float] = []
-        self._w: list[float] = []
+        # one row per range: t - t0, observer north, observer east, z, 1/sigma^2 (grown by doubling)
+        self._data = np.empty((64, 5))
+        self._n = 0
 
     def __len__(self) -> int:
-        return len(self._z)
+        return self._n
 
     def add(self, time_s: float, z: float, sigma: float, observer: tuple[float, float]) -> None:
-        self._t.append(time_s - self.t0)
-        self._o.append(observer)
-        self._z.append(z)
-        self._w.append(1.0 / (sigma * sigma))
+        if self._n == self._data.shape[0]:
+            self._data = np.concatenate([self._data, np.empty_like(self._data)])
+        self._data[self._n] = (time_s - self.t0, observer[0], observer[1], z, 1.0 / (sigma * sigma))
+        self._n += 1
 
     def _residuals(self, x: np.ndarray, dt: np.ndarray, o: np.ndarray, z: np.ndarray,
                    w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -70,17 +69,17 @@ class StartBatch:
 
     def solve(self, q: float, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(x, P) at time_s by (B4)-(B7), or None when the geometry is degenerate."""
-        dt, z, w = np.array(self._t), np.array(self._z), np.array(self._w)
-        o = np.array(self._o)
+        data = self._data[: self._n]
+        dt, o, z, w = data[:, 0], data[:, 1:3], data[:, 3], data[:, 4]
         x = self.xmap.copy()
         cost, d, h, res = self._residuals(x, dt, o, z, w)
         for _ in range(self.MAX_ITERATIONS):
             if (h < 1e-9).any():
                 return None
-            u = d / h[:, None]
-            jac = np.hstack([u, dt[:, None] * u])  # (B2) J_k, one row per range
-            a = self._info0 + (jac.T * w) @ jac  # (B4)
-            b = self._info0 @ (self.x0 - x) + jac.T @ (w * res)  # (B5)
+            jac = _jacobian(d, h, dt)  # (B2) J_k, one row per range
+            jw = jac.T * w
+            a = self._info0 + jw @ jac  # (B4)
+            b = self._info0 @ (self.x0 - x) + jw @ res  # (B5)
             step = np.linalg.solve(a, b)  # (B6)
             for _halving in range(4):
                 xn = x + step
@@ -95,11 +94,19 @@ class StartBatch:
                 break
         if (h < 1e-9).any():
             return None
-        u = d / h[:, None]
-        jac = np.hstack([u, dt[:, None] * u])
+        jac = _jacobian(d, h, dt)
         a = self._info0 + (jac.T * w) @ jac  # (B4) at the solution
         p = np.linalg.inv(a)  # (B7) P(t0)
         if not (np.isfinite(x).all() and np.isfinite(p).all()) or not math.isfinite(cost):
             return None
         self.xmap = x
         return predict_state(x, 0.5 * (p + p.T), q, max(0.0, time_s - self.t0))  # (B7)
+
+
+def _jacobian(d: np.ndarray, h: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """(B2): rows [u_k^T, (t_k - t0) u_k^T], u_k = d_k / h_k."""
+    jac = np.empty((d.shape[0], 4))
+    u = jac[:, :2]
+    np.divide(d, h[:, None], out=u)
+    np.multiply(dt[:, None], u, out=jac[:, 2:])
+    return jac
