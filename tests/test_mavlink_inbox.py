@@ -151,7 +151,7 @@ def test_blocked_loop_delivers_every_range_and_drops_old_telemetry() -> None:
         try:
             ap.sendto(heartbeat(), addr)
             await until(lambda: len(got) == 1)
-            sock = link._transport._transport.get_extra_info("socket")  # type: ignore[attr-defined]
+            sock = link._transport.udp_socket  # type: ignore[attr-defined]
             rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # what the kernel holds
             n_tel = min(2000, rcvbuf // KERNEL_BYTES_PER_DATAGRAM - 2 * N_RANGES)
             assert n_tel >= 4 * BOUND, f"SO_RCVBUF {rcvbuf} too small for the test"

@@ -240,12 +240,9 @@ class MavlinkLink:
         await self._transport.open()
         tr = self._transport
         # asyncio reads one datagram per loop iteration; to let the inbox (not the kernel) decide
-        # what is dropped, the drain empties the socket through this duplicate. The
-        # asyncio transport is reached through UdpTransport's attribute (transport.py has no
-        # public accessor for the socket).
-        aio = getattr(tr, "_transport", None) if isinstance(tr, UdpTransport) else None
-        if aio is not None:
-            sock = aio.get_extra_info("socket")
+        # what is dropped, the drain empties the socket through this duplicate.
+        sock = tr.udp_socket if isinstance(tr, UdpTransport) else None
+        if sock is not None:
             self._rx_sock = socket.socket(sock.family, sock.type, fileno=os.dup(sock.fileno()))
             self._rx_sock.setblocking(False)
         log.info("%s link on %s", self.name, self.url)

@@ -194,6 +194,12 @@ class UdpTransport(Transport):
         self.local_address = sock.getsockname()
         self._transport = tr
 
+    @property
+    def udp_socket(self) -> socket.socket | None:
+        """The bound UDP socket while open (the link empties it per wake, see link.py)."""
+        tr = self._transport
+        return None if tr is None else tr.get_extra_info("socket")
+
     def send(self, data: bytes) -> bool:
         tr = self._transport
         if tr is None or self.peer is None or tr.is_closing():
