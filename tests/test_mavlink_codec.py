@@ -12,7 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.mavlink import messages as m
-from rangeloc_mav.mavlink.codec import MavCodec, SigningConfig, SigningKeyError, load_signing_key
+from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec, SigningKeyError, load_signing_key
 
 
 def autopilot_heartbeat() -> object:
@@ -130,9 +130,9 @@ def key_file(tmp_path: Path, key: bytes, name: str = "key", mode: int = 0o600) -
 
 def test_signed_link_accepts_good_and_drops_unsigned_wrong_key_and_replay(tmp_path: Path) -> None:
     key = bytes(range(32))
-    tx = MavCodec(1, 1, SigningConfig(key_file(tmp_path, key, "a")))
-    rx = MavCodec(1, 191, SigningConfig(key_file(tmp_path, key, "b")))
-    wrong = MavCodec(1, 1, SigningConfig(key_file(tmp_path, bytes(32), "c")))
+    tx = MavCodec(1, 1, LinkSigning(key_file(tmp_path, key, "a")))
+    rx = MavCodec(1, 191, LinkSigning(key_file(tmp_path, key, "b")))
+    wrong = MavCodec(1, 1, LinkSigning(key_file(tmp_path, bytes(32), "c")))
     unsigned = MavCodec(1, 1)
 
     f1 = tx.encode(distance())
@@ -148,8 +148,8 @@ def test_signed_link_accepts_good_and_drops_unsigned_wrong_key_and_replay(tmp_pa
 def test_forged_future_timestamp_does_not_lock_out_the_real_sender(tmp_path: Path) -> None:
     # pymavlink's own check stores the timestamp before checking the hash; ours must not.
     key = os.urandom(32)
-    tx = MavCodec(1, 1, SigningConfig(key_file(tmp_path, key, "a")))
-    rx = MavCodec(1, 191, SigningConfig(key_file(tmp_path, key, "b")))
+    tx = MavCodec(1, 1, LinkSigning(key_file(tmp_path, key, "a")))
+    rx = MavCodec(1, 191, LinkSigning(key_file(tmp_path, key, "b")))
     forged = bytearray(tx.encode(distance()))
     forged[-12:-6] = (2**48 - 1).to_bytes(6, "little")  # far-future timestamp, signature now wrong
     assert rx.decode(bytes(forged)) == []
@@ -158,7 +158,7 @@ def test_forged_future_timestamp_does_not_lock_out_the_real_sender(tmp_path: Pat
 
 
 def test_allow_unsigned_by_name(tmp_path: Path) -> None:
-    rx = MavCodec(1, 191, SigningConfig(key_file(tmp_path, bytes(32)), allow_unsigned=("RADIO_STATUS",)))
+    rx = MavCodec(1, 191, LinkSigning(key_file(tmp_path, bytes(32)), allow_unsigned=("RADIO_STATUS",)))
     plain = MavCodec(1, 1)
     assert len(rx.decode(plain.encode(mavlink2.MAVLink_radio_status_message(1, 2, 3, 4, 5, 6, 7)))) == 1
     assert rx.decode(plain.encode(distance())) == []
@@ -166,12 +166,12 @@ def test_allow_unsigned_by_name(tmp_path: Path) -> None:
 
 def test_old_recording_replayed_as_a_new_stream_is_dropped(tmp_path: Path) -> None:
     key = bytes(32)
-    tx = MavCodec(1, 1, SigningConfig(key_file(tmp_path, key, "a")))
+    tx = MavCodec(1, 1, LinkSigning(key_file(tmp_path, key, "a")))
     tx.mav.signing.timestamp -= 10 * 60 * 100_000  # recorded ten minutes ago
     old = tx.mav.signing.timestamp
     frame = distance().pack(tx.mav)  # pack without encode's clock catch-up
     assert int.from_bytes(frame[-12:-6], "little") == old
-    rx = MavCodec(1, 191, SigningConfig(key_file(tmp_path, key, "b")))
+    rx = MavCodec(1, 191, LinkSigning(key_file(tmp_path, key, "b")))
     assert rx.decode(frame) == []
     assert dict(rx.stats.bad) == {"replayed": 1}
 
@@ -180,7 +180,7 @@ def test_old_recording_replayed_as_a_new_stream_is_dropped(tmp_path: Path) -> No
 def test_key_file_readable_by_others_is_refused(tmp_path: Path, mode: int) -> None:
     path = key_file(tmp_path, bytes(32), mode=mode)
     with pytest.raises(SigningKeyError, match="chmod 600") as exc:
-        MavCodec(1, 191, SigningConfig(path))
+        MavCodec(1, 191, LinkSigning(path))
     assert "\n" not in str(exc.value) and path in str(exc.value)
 
 

@@ -46,8 +46,8 @@ class SigningKeyError(ValueError):
 
 
 @dataclass(frozen=True)
-class SigningConfig:
-    """MAVLink 2 signing for one link.
+class LinkSigning:
+    """MAVLink 2 signing for one link (the service builds one per link from config.SigningConfig).
 
     key_file: 32 raw bytes or 64 hex digits; must not be accessible by group or others.
     link_id: written into our signatures (one per link).
@@ -107,7 +107,7 @@ class CodecStats:
 class MavCodec:
     """Encode and decode MAVLink 2 for one link with our (system_id, component_id)."""
 
-    def __init__(self, system_id: int, component_id: int, signing: SigningConfig | None = None) -> None:
+    def __init__(self, system_id: int, component_id: int, signing: LinkSigning | None = None) -> None:
         self.system_id = system_id
         self.component_id = component_id
         self.stats = CodecStats()

@@ -32,8 +32,7 @@ from rangeloc_mav.config import AppConfig
 from rangeloc_mav.guidance.information import FisherAccumulator
 from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
-from rangeloc_mav.mavlink.codec import MavCodec
-from rangeloc_mav.mavlink.codec import SigningConfig as CodecSigning
+from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec
 from rangeloc_mav.mavlink.link import LinkStats, MavlinkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter
 from rangeloc_mav.mavlink.transport import LinkError
@@ -183,13 +182,13 @@ class Service:
         link_cls, extra = self._link_backend()
         self.link = link_cls(
             _with_baud(cfg.link.url, cfg.link.baud),
-            MavCodec(*own, CodecSigning(signing, link_id=0) if signing else None),
+            MavCodec(*own, LinkSigning(signing, link_id=0) if signing else None),
             self._on_message, self.tlog, LINK_AUTOPILOT, expect_system=cfg.autopilot.system_id, **extra,
         )
         if cfg.range_link.url is not None:
             self.range_link = MavlinkLink(
                 _with_baud(cfg.range_link.url, cfg.range_link.baud),
-                MavCodec(*own, CodecSigning(signing, link_id=1) if signing else None),
+                MavCodec(*own, LinkSigning(signing, link_id=1) if signing else None),
                 self._on_message, self.tlog, LINK_RANGE, expect_system=None, name="range",
             )
         try:
