@@ -34,10 +34,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from rangeloc_sim.testing import StubProcess, free_udp_port
 
 from rangeloc_mav.mavlink.tlog import LINK_SENT, TlogRecord, read_tlog
+from rangeloc_mav.mavlink.transport import RCVBUF_BYTES
 from rangeloc_mav.service.demo import DEFAULT_CONFIG, service_config
 
 __all__ = ["REPO", "FakeAutopilot", "ServiceProcess", "StubProcess", "UdpRelay", "flight_config",
-           "free_udp_port", "sent_setpoints", "tlog_records", "truth_rows", "wait_for", "write_scenario"]
+           "free_udp_port", "kernel_rcvbuf", "sent_setpoints", "tlog_records", "truth_rows",
+           "udp_socket_counters", "wait_for", "write_scenario"]
 
 REPO = Path(__file__).resolve().parents[1]
 SPEEDUP = 4.0
@@ -88,6 +90,34 @@ def wait_for(pred: Any, timeout: float, what: str, period: float = 0.05) -> None
             return
         time.sleep(period)
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def udp_socket_counters(port: int, host: str = "127.0.0.1") -> tuple[int, int] | None:
+    """(rx_queue bytes, kernel drops) of the IPv4 UDP socket bound to host:port, from /proc/net/udp.
+
+    rx_queue is what waits in the socket's receive buffer (skb truesize, the unit the kernel compares
+    with SO_RCVBUF); drops counts the datagrams the kernel discarded unread because that buffer was
+    full, since the socket was created. None when no such socket is open (or /proc is not Linux's).
+    """
+    want = f"{socket.htonl(int.from_bytes(socket.inet_aton(host), 'big')):08X}:{port:04X}"
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    for line in lines:
+        f = line.split()
+        if len(f) >= 13 and f[1] == want:
+            return int(f[4].split(":")[1], 16), int(f[-1])
+    return None
+
+
+def kernel_rcvbuf(requested: int = RCVBUF_BYTES) -> int:
+    """The receive buffer the kernel grants a UDP socket asking for `requested` bytes (the service asks
+    for RCVBUF_BYTES; the kernel doubles the request, capped by net.core.rmem_max): the same syscalls on a
+    socket of our own give the same answer."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, requested)
+        return int(s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
 class ServiceProcess:
