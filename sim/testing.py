@@ -12,6 +12,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 
 def free_udp_port() -> int:
@@ -19,6 +20,20 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def stop_process(proc: subprocess.Popen[Any], timeout: float = 5.0, sig: int = signal.SIGTERM) -> float:
+    """Send `sig` (SIGTERM: a clean stop), wait up to timeout, then SIGKILL; returns the seconds to exit."""
+    if proc.poll() is not None:
+        return 0.0
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    return time.monotonic() - t0
 
 
 class StubProcess:
@@ -60,16 +75,7 @@ class StubProcess:
 
     def stop(self, timeout: float = 5.0) -> float:
         """SIGTERM, wait; returns the seconds it took to exit (kills it if it does not)."""
-        if self.proc is None or self.proc.poll() is not None:
-            return 0.0
-        t0 = time.monotonic()
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        return time.monotonic() - t0
+        return 0.0 if self.proc is None else stop_process(self.proc, timeout)
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:

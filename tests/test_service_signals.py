@@ -9,15 +9,15 @@ Every process is ended in a `finally` (ServiceProcess/StubProcess, demo.fly).
 from __future__ import annotations
 
 import argparse
+import functools
 import signal
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from rangeloc_sim.testing import StubProcess, free_udp_port
+from rangeloc_sim.testing import StubProcess, free_udp_port, stop_process
 
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, LINK_SERVICE, read_tlog
@@ -67,23 +67,11 @@ def test_sighup_rotates_the_tlog_and_records_continue(tmp_path: Path) -> None:
     assert states and states[-1] == "stopped"  # the shutdown record is in the new file
 
 
-def _stop_with_sigint(p: subprocess.Popen[bytes], timeout: float = 3.0) -> float:
-    """demo.stop_process, with SIGINT instead of SIGTERM (Ctrl-C in a terminal)."""
-    t0 = time.monotonic()
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-    return time.monotonic() - t0
-
-
 def test_sigint_stops_an_engaged_service_like_sigterm_and_never_disarms(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(demo, "stop_process", _stop_with_sigint)
+    # demo's stop, with SIGINT instead of SIGTERM (Ctrl-C in a terminal)
+    monkeypatch.setattr(demo, "stop_process", functools.partial(stop_process, sig=signal.SIGINT))
     args = argparse.Namespace(
         duration=12.0, speedup=8.0, autopilot="px4", port=free_udp_port(), out=str(tmp_path), json=True,
         scenario=str(PAPER), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True, config_overrides={},

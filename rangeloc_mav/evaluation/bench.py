@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from rangeloc_sim.testing import free_udp_port, stop_process
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PAPER_SCENARIO = REPO_ROOT / "config" / "scenarios" / "paper.yaml"
@@ -185,12 +186,6 @@ def _one_cpu() -> Iterator[None]:
 # --- the service as its own process ---------------------------------------------------------------
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def service_config(port: int, tlog_dir: Path) -> dict[str, Any]:
     """A config for the measured service: loopback udpin link, PX4, auto_engage, tlog on."""
     return {
@@ -254,13 +249,7 @@ class ServiceProcess:
         return "\n".join(text[-lines:])
 
     def stop(self) -> dict[str, Any]:
-        if self.alive():
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
+        stop_process(self.proc, timeout=10)
         self._stderr.close()
         try:
             return dict(json.loads(self.summary_path.read_text()))

@@ -23,8 +23,6 @@ import itertools
 import json
 import math
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -33,11 +31,13 @@ from typing import Any
 
 import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from rangeloc_sim.testing import free_udp_port, stop_process
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_SCENARIO = REPO / "config" / "scenarios" / "paper.yaml"
 DEFAULT_CONFIG = REPO / "config" / "rangeloc-mav.yaml"
 GCS_SYSTEM, GCS_COMPONENT = 255, 190
+STOP_TIMEOUT_S = 3.0  # SIGTERM -> exit before SIGKILL (the service's goal is 2 s)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -142,12 +142,6 @@ class Pilot(asyncio.DatagramProtocol):
 # --- processes ------------------------------------------------------------------------------------
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _gcs_heartbeat() -> Any:
     gcs, invalid = mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID
     return mavlink2.MAVLink_heartbeat_message(gcs, invalid, 0, 0, 4, 3)
@@ -183,19 +177,6 @@ def _wait_ready(log_path: Path, p: subprocess.Popen[bytes], timeout: float = 30.
         if b" ready: " in log_path.read_bytes():
             return
         time.sleep(0.05)
-
-
-def stop_process(p: subprocess.Popen[bytes], timeout: float = 3.0) -> float:
-    """SIGTERM, wait, then SIGKILL; returns how long it took to exit."""
-    t0 = time.monotonic()
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-    return time.monotonic() - t0
 
 
 # --- analysis -------------------------------------------------------------------------------------
@@ -351,8 +332,8 @@ def fly(args: argparse.Namespace) -> dict[str, Any]:
         try:
             outcome = asyncio.run(_fly(args, pilot, gcs_port, service, stub, 1.0))
         finally:
-            service_exit_s = stop_process(service)
-            stop_process(stub)
+            service_exit_s = stop_process(service, STOP_TIMEOUT_S)
+            stop_process(stub, STOP_TIMEOUT_S)
     service_code = service.returncode
     tlogs = sorted(out.glob("*.tlog"))
     result: dict[str, Any] = {"outcome": outcome, "autopilot": args.autopilot, "scenario": str(args.scenario),
