@@ -396,10 +396,10 @@ def test_nees_moving_target_mean_close_to_dof() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured 88% of steps inside on these seeds (78% before the second-order update and the batch "
-    "start); 70-97% on 4 other 100-run seed sets, mean NEES after 5 s 4.09-4.43. Not the batch "
-    "hand-over (NEES 2.7-3.0 in the window; 4.6 at 10-15 s with batch_window 0 too): median per-run "
-    "NEES is 4.02, a few runs (top 3 of 100: 7.9-10) make the mean ~5% high"))
+    "measured 88% of steps inside on these seeds, mean NEES 4.15 after 5 s. A linear KF linearised at "
+    "the true position on the same draws (consistent by construction) gets 93% and 4.00; the high-NEES "
+    "runs (98, 61, 70) are high there too (noise tail). The ~4% excess is linearising at the estimate "
+    "(not the batch hand-over: batch_window 0 gives the same 4.12 over 300 runs); see docs/estimator.md"))
 def test_nees_consistency_moving() -> None:
     nees = _nees_runs(True, 100, 300)
     inside = _fraction_inside(nees, 50)
