@@ -37,6 +37,7 @@ from rangeloc_mav.evaluation.replay import (
     replay_tlog,
 )
 from rangeloc_mav.guidance.information import FisherAccumulator
+from rangeloc_mav.guidance.law import wrap_angle
 
 CHI2_2_95 = 5.991  # chi-square(2) 95 %: the "2-sigma" ellipse of a 2-D Gaussian
 TURN_WINDOW_S = 1.0  # the smoothed turn rate: heading change over this window
@@ -144,7 +145,7 @@ def turn_rates(report: ReplayReport) -> tuple[np.ndarray, np.ndarray, str]:
     for (ta, ha), (tb, hb) in itertools.pairwise(cmds):
         if tb > ta:
             ts.append(tb - t0)
-            rs.append(math.remainder(hb - ha, 2 * math.pi) / (tb - ta))
+            rs.append(wrap_angle(hb - ha) / (tb - ta))
     return np.asarray(ts), np.asarray(rs), source
 
 

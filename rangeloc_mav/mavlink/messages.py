@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.measurements import RangeMeasurement, Rejection
+from rangeloc_mav.guidance.law import wrap_angle
 
 Flavour = Literal["px4", "ardupilot"]
 
@@ -305,7 +306,7 @@ def velocity_setpoint(
     values = (vn, ve, vd, yaw)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"non-finite setpoint {values}")
-    yaw = math.remainder(yaw, 2 * math.pi)
+    yaw = wrap_angle(yaw)
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, mavlink2.MAV_FRAME_LOCAL_NED,
         VELOCITY_YAW_TYPE_MASK, 0.0, 0.0, 0.0, vn, ve, vd, 0.0, 0.0, 0.0, yaw, 0.0,

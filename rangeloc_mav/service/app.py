@@ -30,6 +30,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.config import AppConfig
 from rangeloc_mav.guidance.information import FisherAccumulator
+from rangeloc_mav.guidance.law import wrap_angle
 from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec
@@ -423,7 +424,7 @@ class Service:
     def _record_decision(self, cmd: Any, velocity: tuple[float, float], range_m: float, pose: Any) -> None:
         """A flown guidance decision: RL_CMD in the tlog, and the turn-rate counter."""
         if self._last_cmd is not None and cmd.time_s > self._last_cmd[0]:
-            dh = math.remainder(cmd.heading - self._last_cmd[1], 2 * math.pi)
+            dh = wrap_angle(cmd.heading - self._last_cmd[1])
             rate = abs(dh) / (cmd.time_s - self._last_cmd[0])
             self.max_abs_turn_rate = max(self.max_abs_turn_rate, rate)
         self._last_cmd = (cmd.time_s, cmd.heading)

@@ -195,6 +195,7 @@ def analyse_tlog(tlog: Path, truth: Path | None = None) -> dict[str, Any]:
     """What a tlog alone says about a flight (read with mavutil, as any tool would)."""
     from pymavlink import mavutil
 
+    from rangeloc_mav.guidance.law import wrap_angle
     from rangeloc_mav.mavlink import messages as mm
 
     counts: dict[str, int] = {}
@@ -229,7 +230,7 @@ def analyse_tlog(tlog: Path, truth: Path | None = None) -> dict[str, Any]:
     for a, b in itertools.pairwise(decisions):
         dt = b.time_s - a.time_s
         if dt > 0 and math.isfinite(a.heading) and math.isfinite(b.heading):
-            rate = max(rate, abs(math.remainder(b.heading - a.heading, 2 * math.pi)) / dt)
+            rate = max(rate, abs(wrap_angle(b.heading - a.heading)) / dt)
     out: dict[str, Any] = {
         "tlog": str(tlog),
         "message_counts": counts,
