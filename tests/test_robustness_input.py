@@ -35,9 +35,11 @@ from tests.test_robustness_common import (
     fake_config,
     flight_config,
     free_udp_port,
+    kernel_rcvbuf,
     open_fake,
     pack,
     truth_rows,
+    udp_socket_counters,
     wait_for,
     write_scenario,
 )
@@ -77,55 +79,96 @@ def malformed_frames(n: int, rng: random.Random) -> dict[str, list[bytes]]:
     return out
 
 
+# The flood is paced by what waits in the service's socket (rx_queue in /proc/net/udp): a burst goes
+# out only once less than HIGH_WATER_DATAGRAMS' worth is queued, so neither the kernel (buffer full:
+# dropped unread, uncountable by the app) nor the inbox's bound (256) needs to drop, however slowly a
+# shared machine runs the service; and never faster than the original pace, 55,000 datagrams/s.
+BURST = 50  # random datagrams per socket per burst (plus BURST // 5 malformed frames)
+HIGH_WATER_DATAGRAMS = 100
+MAX_RATE = 55_000  # datagrams/s offered at most
+TRUESIZE = 1536  # kernel accounting (skb truesize) of one small loopback datagram, at most
+
+
 @pytest.mark.slow
 @pytest.mark.e2e
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(180)
 def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
-    """100k random datagrams + 10k malformed frames (paced, ~5 s) while tracking: the vehicle keeps
-    getting setpoints at the configured rate, every drop is counted by reason in the service's summary,
-    the stray sender never becomes the peer nor hears a reply, RSS stays within RSS_MARGIN."""
+    """100k random datagrams + 10k malformed frames while tracking: the vehicle keeps getting setpoints
+    at the configured rate, every datagram is accounted for by reason in the service's summary, the
+    stray sender never becomes the peer nor hears a reply, RSS stays within RSS_MARGIN.
+
+    Accounting is exact, not hoped for: what the service never received (the kernel dropped it, socket
+    buffer full) is read from the kernel's per-socket drop counter, and what the inbox dropped unparsed
+    (its bound) from the summary; both are class-blind, so each class's count plus those losses must
+    cover what was sent of it. The pacing above keeps those losses near zero; they are printed."""
     rng = random.Random(9)
     bad = malformed_frames(N_MALFORMED, rng)
     scenario = write_scenario(tmp_path / "scenario.yaml")
     port = free_udp_port()
     cfg = flight_config(port, tmp_path, speedup=SPEEDUP, scenario=scenario)
     rate_wall = cfg["guidance"]["setpoint_rate"] * SPEEDUP
+    high_water = min(kernel_rcvbuf() // 4, HIGH_WATER_DATAGRAMS * TRUESIZE)
     stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     stray.bind(("127.0.0.1", 0))
     stray.setblocking(False)
     # A stray "autopilot": valid heartbeat in OFFBOARD and a position, from another address.
     stray_mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     stray_hb = bytes(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(stray_mav))
+    sent_bad = dict.fromkeys(bad, 0)
+    sent_stray = sent_junk = 0
+    waited_s = 0.0
     try:
         with ServiceProcess(cfg, tmp_path) as svc, UdpRelay(port) as relay, StubProcess(
             ["--scenario", str(scenario), "--connect", f"udpout:127.0.0.1:{relay.port}", "--speedup",
              str(SPEEDUP), "--truth", str(tmp_path / "truth.csv"), "--quiet"]):
             wait_for(lambda: "setpoints: guidance" in svc.log(), 30, "guidance streaming")
-            time.sleep(1.0)
+            time.sleep(1.0)  # settle before the RSS baseline
             rss0 = svc.rss()
             junk = [rng.randbytes(rng.randrange(1, 280)) for _ in range(1000)]
-            frames = [f for kind in bad.values() for f in kind]
+            frames = [(kind, f) for kind, fs in bad.items() for f in fs]
             rng.shuffle(frames)
+
+            def inject(data: bytes) -> bool:
+                n = relay.injected
+                relay.inject(data)
+                return relay.injected > n
+
+            def queued() -> int:
+                c = udp_socket_counters(port)
+                assert c is not None, "the service's socket is gone"
+                return c[0]
+
             t_start = time.monotonic()
-            sent_stray = 0
+            deadline = t_start + 120.0
             i = 0
             while i < N_RANDOM // 2:
-                for _ in range(250):  # paced: 250 + 250 random + 50 malformed per 10 ms tick at most
-                    relay.inject(junk[i % 1000])
+                t_wait = time.monotonic()
+                while queued() > high_water:  # the service is behind: wait for it, bounded
+                    assert time.monotonic() < deadline, "the service stopped reading its socket"
+                    time.sleep(0.001)
+                waited_s += time.monotonic() - t_wait
+                for _ in range(BURST):
+                    sent_junk += inject(junk[i % 1000])
                     try:
                         stray.sendto(junk[(i * 7) % 1000], ("127.0.0.1", port))
                         sent_stray += 1
                     except BlockingIOError:
                         pass
                     i += 1
-                for f in frames[(i // 5) - 50 : i // 5]:
-                    relay.inject(f)
-                if i % 5000 == 0:
-                    stray.sendto(stray_hb, ("127.0.0.1", port))
-                    sent_stray += 1
-                time.sleep(0.01)
+                    if i % 5000 == 0:
+                        stray.sendto(stray_hb, ("127.0.0.1", port))
+                        sent_stray += 1
+                for kind, f in frames[(i - BURST) // 5 : i // 5]:
+                    sent_bad[kind] += inject(f)
+                ahead = t_start + i * 2.2 / MAX_RATE - time.monotonic()
+                if ahead > 0:
+                    time.sleep(ahead)
             t_end = time.monotonic()
-            time.sleep(1.0)
+            wait_for(lambda: queued() == 0, 30, "the service to read what is queued")
+            time.sleep(0.2)  # what it read reaches the inbox's drain (microseconds; generous)
+            kernel = udp_socket_counters(port)  # before the service closes its socket
+            assert kernel is not None
+            from_stub = relay.forwarded_to_service
             rss1 = svc.rss()
             assert svc.proc is not None and svc.proc.poll() is None, svc.log()[-2000:]
             during = [t for t in relay.setpoint_times if t_start <= t <= t_end]
@@ -138,16 +181,31 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
     s = svc.summary()
     log = svc.log()
     flood_s = t_end - t_start
+    link = s["links"]["autopilot"]
+    kernel_drops = kernel[1]
+    blind = kernel_drops + link["telemetry_dropped"] + link["priority_dropped"]  # class unknown
+    print(f"flood {flood_s:.1f} s ({waited_s:.1f} s waiting for the service), "
+          f"{len(during) / flood_s:.0f} setpoints/s (rate {rate_wall:g}), max gap {max(gaps) * 1e3:.0f} ms, "
+          f"RSS {rss0 >> 20} -> {rss1 >> 20} MiB, bad {link['bad']}, stray {link['stray']} of {sent_stray}; "
+          f"dropped unread by the kernel {kernel_drops}, by the inbox {link['telemetry_dropped']} "
+          f"telemetry / {link['priority_dropped']} priority (peak {link['inbox_peak']})")
     assert code == 0 and s["handler_errors"] == 0
-    assert 2.0 < flood_s < 20.0
+    assert sent_junk + sent_stray >= N_RANDOM and sum(sent_bad.values()) >= N_MALFORMED  # issue 9's load
     # The vehicle kept getting setpoints at (at least) the configured rate throughout.
     assert len(during) >= 0.9 * rate_wall * flood_s, (len(during), flood_s)
     assert max(gaps) < 4.0 / rate_wall, max(gaps)
-    link = s["links"]["autopilot"]
-    assert link["stray"] >= 0.95 * sent_stray  # counted, dropped undecoded
-    for reason in ("bad_crc", "truncated", "unknown_id", "bad_length"):
-        assert link["bad"].get(reason, 0) >= 0.95 * len(bad[reason]), (reason, link["bad"])
-    assert link["bad"].get("bad_prefix", 0) >= 0.5 * N_RANDOM / 2  # most random datagrams
+    # Every datagram that reached the service's port is accounted for: from the peer (decoded or
+    # not), stray, before the lock, dropped by the inbox, or dropped by the kernel. (The summary is
+    # taken later than the relay's count: the stub's traffic since only adds.)
+    counted = link["datagrams"] + link["stray"] + link["before_lock"]
+    arrived = from_stub + relay.injected + sent_stray
+    assert counted + blind >= arrived, (counted, blind, arrived, link)
+    assert blind <= 0.1 * arrived, "the pacing failed: the per-class counts below mean little"
+    # Per class: strays are counted as strays (and dropped undecoded), malformed frames by reason.
+    assert sent_stray - blind <= link["stray"] <= sent_stray, (link["stray"], sent_stray, blind)
+    for reason, n in sent_bad.items():
+        assert link["bad"].get(reason, 0) + blind >= n, (reason, n, blind, link["bad"])
+    assert link["bad"].get("bad_prefix", 0) + blind >= 0.5 * sent_junk  # most random datagrams
     assert log.count("peer is") == 1 and "silent for" not in log  # the stray never took the link
     assert rss1 - rss0 < RSS_MARGIN, (rss0, rss1)
     # Still tracking at the end (the state before SIGTERM), still in OFFBOARD in the stub's truth.
@@ -155,9 +213,6 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
     rows = truth_rows(tmp_path / "truth.csv")
     flying = [r for r in rows if float(r["t"]) > float(rows[-1]["t"]) - 2.0 * SPEEDUP - 1.0]
     assert any(r["mode"] == "OFFBOARD" for r in flying)
-    print(f"flood {flood_s:.1f} s, {len(during) / flood_s:.0f} setpoints/s (rate {rate_wall:g}), "
-          f"max gap {max(gaps) * 1e3:.0f} ms, RSS {rss0 >> 20} -> {rss1 >> 20} MiB, bad {link['bad']}, "
-          f"stray {link['stray']}")
 
 
 def test_not_measurements_rejected_with_a_reason_by_the_running_service(tmp_path: Path) -> None:
