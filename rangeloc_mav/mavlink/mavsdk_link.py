@@ -69,7 +69,6 @@ log = logging.getLogger("rangeloc_mav.mavsdk")
 
 COMMAND_TIMEOUT_S = 5.0  # wall clock; MAVSDK gives up on an unanswered command after about 2 s itself
 COMMAND_QUEUE = 32  # commands waiting for the worker; more are dropped and counted
-WATCH_PERIOD_S = 0.02  # how often the link checks whether MAVSDK must stop streaming (wall clock)
 
 
 @dataclass
@@ -148,8 +147,7 @@ class MavsdkLink(MavlinkLink):
         self._sdk = Mavsdk(cfg)
         await self._sdk.add_any_connection("raw://")
         self._sdk._mavsdk.subscribe_raw_bytes_to_be_sent(self._from_mavsdk)  # sync API: no wrapper in 4.1
-        self._tasks = [asyncio.create_task(self._discover()), asyncio.create_task(self._command_worker()),
-                       asyncio.create_task(self._watch())]
+        self._tasks = [asyncio.create_task(self._discover()), asyncio.create_task(self._command_worker())]
         log.info("MAVSDK %s attached to the %s link (raw bytes)", await self._sdk.version(), self.name)
 
     def close(self) -> None:
@@ -213,7 +211,14 @@ class MavsdkLink(MavlinkLink):
         self.send_frame(frame)  # counted, tlogged as LINK_SENT, raw
 
     def _may_stream(self) -> bool:
-        return self._mavsdk_streaming and (self.streaming is None or self.streaming())
+        """The stop rule, judged on each setpoint frame MAVSDK hands us (it re-sends at 20 Hz): no timer."""
+        if not self._mavsdk_streaming:
+            return False
+        if self.streaming is not None and not self.streaming():
+            self._stop_stream("the supervisor stopped the stream")
+        elif time.monotonic() - self._last_setpoint > self.setpoint_timeout_s:
+            self._stop_stream("no setpoint from the service")
+        return self._mavsdk_streaming
 
     def _tap(self, msg: Any, link: MavlinkLink) -> None:
         """Keep what the stop rule and the hold setpoint need, then hand the message to the service."""
@@ -359,16 +364,6 @@ class MavsdkLink(MavlinkLink):
             log.warning("MAVSDK %s failed: %s (%d so far)", label, exc, n)
 
     # --- the stop rule ------------------------------------------------------------------------
-
-    async def _watch(self) -> None:
-        while True:
-            await asyncio.sleep(WATCH_PERIOD_S)
-            if not self._mavsdk_streaming:
-                continue
-            if self.streaming is not None and not self.streaming():
-                self._stop_stream("the supervisor stopped the stream")
-            elif time.monotonic() - self._last_setpoint > self.setpoint_timeout_s:
-                self._stop_stream("no setpoint from the service")
 
     def _stop_stream(self, why: str) -> None:
         """From now on MAVSDK's re-sent setpoints are dropped; no mode command (see the module doc)."""
