@@ -137,7 +137,7 @@ def test_udpin_locks_on_the_autopilot_heartbeat_and_ignores_strays(tmp_path: Pat
             await until(lambda: link.stats.stray == 5)
             assert link.peer == autopilot.getsockname()
 
-            assert link.send(m.velocity_setpoint(None, 1, 1, 1, 1.0, 2.0, 0.0, 0.5))
+            assert link.send(m.velocity_setpoint(1, 1, 1, 1.0, 2.0, 0.0, 0.5))
             data = await recv(autopilot)
             sp = MavCodec(1, 1).decode(data)[0]
             assert sp.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and sp.get_srcComponent() == 191

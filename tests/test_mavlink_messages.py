@@ -184,7 +184,7 @@ def test_arm_takeoff_interval() -> None:
 
 
 def test_velocity_setpoint_on_the_wire() -> None:
-    sp = from_wire(m.velocity_setpoint(None, 123456, 1, 1, 3.0, -4.0, 0.5, 4.0), 1, 191)
+    sp = from_wire(m.velocity_setpoint(123456, 1, 1, 3.0, -4.0, 0.5, 4.0), 1, 191)
     assert sp.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED and sp.type_mask == 0x09C7 == 2503
     assert (sp.vx, sp.vy, sp.vz) == (3.0, -4.0, 0.5)
     assert sp.yaw == pytest.approx(4.0 - 2 * math.pi, abs=1e-6)  # radians, wrapped to [-pi, pi]
@@ -194,9 +194,9 @@ def test_velocity_setpoint_on_the_wire() -> None:
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_no_non_finite_setpoint(bad: float) -> None:
     with pytest.raises(ValueError, match="non-finite"):
-        m.velocity_setpoint(None, 0, 1, 1, bad, 0.0, 0.0, 0.0)
+        m.velocity_setpoint(0, 1, 1, bad, 0.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="non-finite"):
-        m.velocity_setpoint(None, 0, 1, 1, 0.0, 0.0, 0.0, bad)
+        m.velocity_setpoint(0, 1, 1, 0.0, 0.0, 0.0, bad)
 
 
 def test_altitude_hold_vd() -> None:

@@ -50,7 +50,7 @@ def write_sample(w: TlogWriter) -> list[tuple[int, str]]:
     w.write(ap.encode(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 6 << 16, 4, 3)), LINK_AUTOPILOT, 1_000_000)
     ds = mavlink2.MAVLink_distance_sensor_message(1, 20, 20000, 5000, 3, 7, 0, 0)
     w.write(radio.encode(ds), LINK_RANGE, 2_000_000)
-    w.write(us.encode(m.velocity_setpoint(None, 1, 1, 1, 1.0, 0.0, 0.0, 0.0)), LINK_SENT, 3_000_000)
+    w.write(us.encode(m.velocity_setpoint(1, 1, 1, 1.0, 0.0, 0.0, 0.0)), LINK_SENT, 3_000_000)
     w.write(us.encode_record(m.estimate_record(est)), LINK_SERVICE, 4_000_000)
     w.write(us.encode_record(m.state_record("tracking")), LINK_SERVICE, 5_000_000)
     return [

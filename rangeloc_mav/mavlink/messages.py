@@ -293,16 +293,13 @@ def message_interval_command(
 
 
 def velocity_setpoint(
-    mav: Any, time_boot_ms: int, target_system: int, target_component: int,
-    vn: float, ve: float, vd: float, yaw: float,
+    time_boot_ms: int, target_system: int, target_component: int, vn: float, ve: float, vd: float, yaw: float,
 ) -> Any:
     """SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_LOCAL_NED, type_mask 0x09C7: velocity (m/s) + yaw (rad).
 
-    `mav` (a MavCodec, a pymavlink MAVLink or None) is not needed: the message is built
-    directly. z is ignored with this mask, so altitude is held through vd
-    (see altitude_hold_vd). Non-finite values raise ValueError: never a NaN setpoint.
+    z is ignored with this mask, so altitude is held through vd (see altitude_hold_vd).
+    Non-finite values raise ValueError: never a NaN setpoint.
     """
-    del mav
     values = (vn, ve, vd, yaw)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"non-finite setpoint {values}")

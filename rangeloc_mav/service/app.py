@@ -451,7 +451,7 @@ class Service:
     def _send_setpoint(self, sp: Setpoint) -> bool:
         ms = int(self.now() * 1000.0)
         ap = self.config.autopilot
-        msg = mm.velocity_setpoint(None, ms, ap.system_id, ap.component_id, sp.vn, sp.ve, sp.vd, sp.yaw)
+        msg = mm.velocity_setpoint(ms, ap.system_id, ap.component_id, sp.vn, sp.ve, sp.vd, sp.yaw)
         return self._send(msg)
 
     def _status_line(self) -> str:
