@@ -200,7 +200,7 @@ class Service:
             # watchdog task extends the start timeout (docs/service.md).
             log.info("ready: %s, own ids %d/%d, waiting for autopilot system %d (%s)", cfg.link.url,
                      *own, cfg.autopilot.system_id, cfg.autopilot.flavour)
-            self._record_state(self.supervisor.state, self.supervisor.reason)
+            self._record_state(self.supervisor.state)
             self._tasks = [
                 asyncio.create_task(self._periodic(HEARTBEAT_PERIOD_S, self._send_heartbeat)),
                 asyncio.create_task(self._periodic(TICK_PERIOD_S, self._tick)),
@@ -464,9 +464,8 @@ class Service:
         if self.tlog is not None and self.link is not None:
             self.tlog.write(self.link.codec.encode_record(msg), LINK_SERVICE)
 
-    def _record_state(self, state: State, reason: str) -> None:
+    def _record_state(self, state: State) -> None:
         self._record(mm.state_record(str(state)))
-        del reason
 
     def _tick(self) -> None:
         self.gate.progress()
@@ -485,7 +484,7 @@ class Service:
                 level = logging.WARNING if a.severity <= 4 else logging.INFO
                 log.log(level, "state %s -> %s (%s); setpoints: %s", a.old, a.new, a.reason, a.stream)
                 self._send(mm.statustext(a.text, a.severity))
-                self._record_state(a.new, a.reason)
+                self._record_state(a.new)
                 self.notifier.status(f"{a.new}: {a.reason}")
             elif isinstance(a, EngageCommand):
                 log.info("auto_engage: requesting %s", "OFFBOARD" if flavour == "px4" else "GUIDED")
