@@ -147,6 +147,27 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def apply_override(data: dict[str, Any], item: str) -> None:
+    """Set one `--set KEY.PATH=VALUE` (VALUE is YAML) in a mapping, making sub-mappings on the way.
+
+    ConfigError(KEY, ...) names the item when it has no '=' or no key, or when VALUE is not YAML.
+    """
+    key, sep, raw = item.partition("=")
+    parts = [p for p in key.strip().split(".") if p]
+    if not sep or not parts:
+        raise ConfigError(key, f"--set {item}: expected SECTION.KEY=VALUE")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(key, f"--set {item}: the value is not valid YAML") from None
+    node = data
+    for p in parts[:-1]:  # e.g. estimator.init.position_sigma
+        child = node.get(p)
+        node[p] = child = dict(child) if isinstance(child, dict) else {}
+        node = child
+    node[parts[-1]] = value
+
+
 # --- the sections shared by the offline simulator and the live service -------------------------
 
 

@@ -8,8 +8,9 @@ import sys
 import time
 from typing import IO, Any
 
-import yaml
 from rangeloc_sim.scenario import Scenario, ScenarioError, load_scenario
+
+from rangeloc_mav.config import ConfigError, apply_override
 
 EXIT_CONFIG = 2  # the systemd unit and scripts treat 2 as "fix the configuration"
 
@@ -39,23 +40,16 @@ def load(args: argparse.Namespace) -> Scenario:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise UserError(f"{args.scenario}: {exc}") from None
-    sections: dict[str, dict[str, Any]] = {"estimator": dict(scenario.estimator),
-                                           "guidance": dict(scenario.guidance)}
+    sections: dict[str, Any] = {"estimator": dict(scenario.estimator), "guidance": dict(scenario.guidance)}
     for item in args.overrides:
-        key, sep, raw = item.partition("=")
-        parts = key.strip().split(".")
+        key, sep, _ = item.partition("=")
+        parts = [p for p in key.strip().split(".") if p]
         if not sep or len(parts) < 2 or parts[0] not in sections:
             raise UserError(f"--set {item}: expected estimator.KEY=VALUE or guidance.KEY=VALUE")
         try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
+            apply_override(sections, item)
+        except ConfigError:  # the key was checked above: only the value can be wrong
             raise UserError(f"--set {item}: the value is not valid YAML") from None
-        node = sections[parts[0]]
-        for p in parts[1:-1]:  # e.g. estimator.init.position_sigma
-            child = node.get(p)
-            node[p] = child = dict(child) if isinstance(child, dict) else {}
-            node = child
-        node[parts[-1]] = value
     if args.runs is not None and args.runs < 1:
         raise UserError(f"--runs must be >= 1, got {args.runs}")
     return dataclasses.replace(scenario, **sections)

@@ -26,9 +26,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from rangeloc_mav.config import AppConfig, ConfigError, EstimatorConfig, from_mapping, load_yaml
+from rangeloc_mav.config import (
+    AppConfig,
+    ConfigError,
+    EstimatorConfig,
+    apply_override,
+    from_mapping,
+    load_yaml,
+)
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker
@@ -516,20 +521,7 @@ def load_config(path: str | None, overrides: list[str] | tuple[str, ...] = ()) -
     """The service config (or the defaults) with SECTION.KEY=VALUE overrides; ConfigError names the key."""
     data = {} if path is None else load_yaml(path)
     for item in overrides:
-        key, sep, raw = item.partition("=")
-        parts = [p for p in key.strip().split(".") if p]
-        if not sep or not parts:
-            raise ConfigError(key, f"--set {item}: expected SECTION.KEY=VALUE")
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            raise ConfigError(key, f"--set {item}: the value is not valid YAML") from None
-        node = data
-        for p in parts[:-1]:
-            child = node.get(p)
-            node[p] = child = dict(child) if isinstance(child, dict) else {}
-            node = child
-        node[parts[-1]] = value
+        apply_override(data, item)
     return from_mapping(AppConfig, data)
 
 
