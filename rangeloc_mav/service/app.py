@@ -400,12 +400,6 @@ class Service:
             self.localiser.last_command = None
         result = self.localiser.step(m, own)
         up = result.update
-        if up.accepted:
-            self.ranges_accepted += 1
-            if up.estimate is not None:
-                self._add_fim(own.position, up.estimate.position, m.sigma_m)
-        elif up.rejection is not None:
-            self.ranges_rejected[up.rejection.reason] += 1
         est = up.estimate
         cmd = result.command
         velocity: tuple[float, float] | None = None
@@ -414,7 +408,14 @@ class Service:
                                                self.config.safety.min_standoff)
             self.commands_sent["standoff_limited"] += int(limited)
             self.streamer.set_command(velocity, cmd.yaw)
-        if est is not None:  # after the setpoint: the tlog record is not on the range -> setpoint path
+        # After the setpoint: counters, the FIM and the tlog record are not on the range -> setpoint path.
+        if up.accepted:
+            self.ranges_accepted += 1
+            if est is not None:
+                self._add_fim(own.position, est.position, m.sigma_m)
+        elif up.rejection is not None:
+            self.ranges_rejected[up.rejection.reason] += 1
+        if est is not None:
             self._record(mm.estimate_record(est))
         valid = est is not None and est.healthy
         self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged))
