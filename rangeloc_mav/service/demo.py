@@ -78,6 +78,10 @@ class Pilot(asyncio.DatagramProtocol):
         self.altitude = 0.0
         self.position_seen = False
         self.texts: list[str] = []
+        # Vehicle time as heard on this link (time_boot_ms), summed over reboots: what --duration counts
+        self.vehicle_s: float | None = None
+        self.engaged_vehicle_s: float | None = None
+        self._last_boot_s: float | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -88,6 +92,9 @@ class Pilot(asyncio.DatagramProtocol):
         self.peer = addr
         for msg in self.codec.decode(data):
             t = msg.get_type()
+            boot_ms = getattr(msg, "time_boot_ms", None)
+            if isinstance(boot_ms, int):
+                self._vehicle_clock(boot_ms / 1000.0)
             if t == "HEARTBEAT":
                 st = mm.vehicle_status_from_heartbeat(msg, self.system_id)
                 if st is not None:
@@ -98,6 +105,24 @@ class Pilot(asyncio.DatagramProtocol):
                 self.position_seen = True
             elif t == "STATUSTEXT":
                 self.texts.append(str(msg.text))
+
+    def _vehicle_clock(self, boot_s: float) -> None:
+        last = self._last_boot_s
+        if last is None:
+            self.vehicle_s = boot_s
+        elif boot_s >= last:
+            self.vehicle_s = (self.vehicle_s or 0.0) + boot_s - last
+        elif boot_s < last - 1.0:  # a reboot: a new boot clock from about zero
+            self.vehicle_s = (self.vehicle_s or 0.0) + boot_s
+        else:
+            return  # a message stamped a little earlier than the last one: keep the clock monotonic
+        self._last_boot_s = boot_s
+
+    def flown_s(self) -> float | None:
+        """Vehicle time since engaging, as heard on this link (None: no time_boot_ms heard)."""
+        if self.vehicle_s is None or self.engaged_vehicle_s is None:
+            return None
+        return self.vehicle_s - self.engaged_vehicle_s
 
     def send(self, msg: Any) -> None:
         if self.transport is not None and self.peer is not None:
@@ -124,6 +149,7 @@ class Pilot(asyncio.DatagramProtocol):
                 self._takeoff()
             elif self.engaged_at is None:
                 self.engaged_at = asyncio.get_running_loop().time()
+                self.engaged_vehicle_s = self.vehicle_s
                 return
             await asyncio.sleep(period)
 
@@ -266,15 +292,29 @@ async def _fly(args: argparse.Namespace, pilot: Pilot, gcs_port: int, service: s
     except TimeoutError:
         return f"not engaged within {engage_timeout:.0f} s (mode {pilot.mode_name or 'unknown'})"
     hb = asyncio.create_task(pilot.heartbeats())
-    end = loop.time() + args.duration / args.speedup
-    while loop.time() < end:
+    # --duration is vehicle time: counted on the stub's clock as heard, since a stub that cannot keep
+    # up (a busy machine) lets vehicle time fall behind K x wall time. Bounded in wall time all the same.
+    nominal = args.duration / args.speedup
+    start = loop.time()
+    bound = start + 4.0 * nominal + 30.0
+    outcome = "flown"
+    while True:
         if service.poll() is not None or stub.poll() is not None:
             break
-        await asyncio.sleep(0.1)
+        flown = pilot.flown_s()
+        if flown is None and pilot.engaged_vehicle_s is None and loop.time() >= start + nominal:
+            break  # no time_boot_ms on this link at all: wall time x speed-up is all there is
+        if flown is not None and flown >= args.duration:
+            break
+        if loop.time() >= bound:
+            outcome = (f"flew {flown or 0.0:.1f} of {args.duration:g} s of vehicle time in "
+                       f"{loop.time() - start:.0f} s")
+            break
+        await asyncio.sleep(0.05)
     hb.cancel()
     if pilot.transport is not None:
         pilot.transport.close()
-    return "flown"
+    return outcome
 
 
 def run(args: argparse.Namespace) -> int:
