@@ -120,7 +120,9 @@ def test_pilot_mode_change_stops_setpoints_and_no_reengage(
 ) -> None:
     fault_t = 22.0
     scenario = scenario_with(tmp_path, [{"time": fault_t, "kind": "pilot_mode", "mode": mode}])
-    r = fly(tmp_path, autopilot, scenario=scenario, duration=22.0)
+    # The demo's duration is vehicle time after engaging (counted on the stub's clock, which a busy
+    # machine slows): the flight ends after fault_t + 2 s of vehicle time whenever it engaged.
+    r = fly(tmp_path, autopilot, scenario=scenario, duration=fault_t + 2.0)
     sent = sent_with_vehicle_time(r["tlog"])
     setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert setpoints and min(setpoints) < fault_t - 5  # it was commanding before
@@ -134,14 +136,23 @@ def test_pilot_mode_change_stops_setpoints_and_no_reengage(
 
 @pytest.mark.slow
 def test_link_drop_is_survived_and_reported(tmp_path: Path) -> None:
+    """The fault is at a fixed vehicle time; every wait is on vehicle time too: the demo's duration is
+    vehicle time after engaging, counted on the stub's clock (a stub slowed by a busy machine makes the
+    flight longer in wall time, not shorter in vehicle time), so the flight ends at least
+    drop_t + drop_s + 6 s of vehicle time in, whenever it engaged. (Formerly the demo counted
+    duration / speed-up of wall time: under load the stub's vehicle time fell behind and the flight
+    could end before the link had been back 3 s, "no heartbeat after the link drop".)"""
     drop_t, drop_s = 25.0, 4.0
     scenario = scenario_with(tmp_path, [{"time": drop_t, "kind": "link_drop", "duration": drop_s}])
-    r = fly(tmp_path, "px4", scenario=scenario, duration=30.0)
+    r = fly(tmp_path, "px4", scenario=scenario, duration=drop_t + drop_s + 6.0)
     assert r["service_exit_code"] == 0
+    sent = sent_with_vehicle_time(r["tlog"])
+    state_times = [(vt, m.text) for vt, m in sent if m.get_type() == "STATUSTEXT" and "tracking" in m.text]
+    # the precondition: it was tracking before the drop (engaged in time), else nothing is tested here
+    assert state_times and state_times[0][0] < drop_t, (state_times, r["states"])
     states = r["states"]
     assert "tracking" in states and "failsafe" in states
     assert states.index("failsafe") > states.index("tracking")
-    sent = sent_with_vehicle_time(r["tlog"])
     texts = [m.text for _, m in sent if m.get_type() == "STATUSTEXT"]
     assert any("failsafe" in t for t in texts)
     # the link came back: the autopilot is heard after the drop, and our heartbeats go on
