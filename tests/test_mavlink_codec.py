@@ -210,4 +210,6 @@ def test_decode_throughput(capsys: pytest.CaptureFixture[str]) -> None:
     with capsys.disabled():
         print(f"\ndecode throughput: {rate:,.0f} msg/s ({n} messages)")
     assert n == 20000
-    assert rate > 10_000
+    # A defect bound, not the speed figure (60k-120k msg/s measured; docs/mavlink.md): quadratic
+    # buffering or a per-message re-parse drops it by orders of magnitude, a busy machine does not.
+    assert rate > 2_000

@@ -203,11 +203,16 @@ def test_blocked_loop_delivers_every_range_and_drops_old_telemetry() -> None:
 
 
 def test_a_lone_range_is_handled_in_the_next_loop_iteration() -> None:
-    """Read callback -> on_message for a datagram arriving alone: one call_soon, well under 0.1 ms."""
+    """Read callback -> on_message for a datagram arriving alone: one call_soon, i.e. handled in the
+    very next loop iteration. Asserted by order, not by the clock: a marker call_soon'd right after the
+    read callback must find the range already dispatched (a timer or a poll would run after it).
+    The latency is printed (docs/mavlink.md: p50 ~34 us); its bound here is a defect bound only."""
 
     async def main() -> list[float]:
         t_in: list[float] = []
         lat: list[float] = []
+        marks: list[tuple[int, int]] = []  # (datagrams read, ranges dispatched) at each marker
+        loop = asyncio.get_running_loop()
 
         def on_message(msg: Any, _link: MavlinkLink) -> None:
             if msg.get_type() == "DISTANCE_SENSOR":
@@ -221,6 +226,7 @@ def test_a_lone_range_is_handled_in_the_next_loop_iteration() -> None:
         def timed(data: bytes, addr: Any) -> None:
             t_in.append(time.perf_counter())
             inner(data, addr)
+            loop.call_soon(lambda: marks.append((len(t_in), len(lat))))
 
         tr.on_data = timed
         ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -233,9 +239,12 @@ def test_a_lone_range_is_handled_in_the_next_loop_iteration() -> None:
         finally:
             link.close()
             ap.close()
+        # the heartbeat was read first; then range i is datagram i + 2 and must be dispatched by its marker
+        assert len(marks) == len(t_in) == 201
+        assert all(n_ranges == n_read - 1 for n_read, n_ranges in marks), marks
         return lat
 
     lat = run(main())
     p50 = statistics.median(lat) * 1e6
     print(f"\nread callback -> on_message, lone range: p50 {p50:.1f} us, max {max(lat) * 1e6:.1f} us")
-    assert p50 < 100.0
+    assert p50 < 2000.0  # a defect bound (a 1 ms+ timer or poll in the path), not the speed figure

@@ -39,7 +39,7 @@ from rangeloc_mav.service.demo import DEFAULT_CONFIG, service_config
 
 __all__ = ["REPO", "FakeAutopilot", "ServiceProcess", "StubProcess", "UdpRelay", "flight_config",
            "free_udp_port", "kernel_rcvbuf", "sent_setpoints", "tlog_records", "truth_rows",
-           "udp_socket_counters", "wait_for", "write_scenario"]
+           "truth_time", "udp_socket_counters", "wait_for", "wait_vehicle_time", "write_scenario"]
 
 REPO = Path(__file__).resolve().parents[1]
 SPEEDUP = 4.0
@@ -197,6 +197,28 @@ def tlog_records(directory: Path) -> list[TlogRecord]:
 def sent_setpoints(records: list[TlogRecord]) -> list[TlogRecord]:
     return [r for r in records if r.link_number == LINK_SENT
             and r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+
+def truth_time(path: Path) -> float:
+    """The stub's vehicle time, s: `t` of the last complete row of its truth CSV (flushed once a vehicle
+    second), or -1 before it has one. Waiting on this instead of sleeping K-scaled wall time keeps a
+    test in vehicle time when a busy machine makes the stub fall behind its speed-up."""
+    try:
+        with path.open("rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 4096))
+            lines = f.read().split(b"\n")
+    except OSError:
+        return -1.0
+    for line in reversed(lines[:-1]):  # the last element is after the final newline (or a partial row)
+        with contextlib.suppress(ValueError, IndexError):
+            return float(line.split(b",")[0])
+    return -1.0
+
+
+def wait_vehicle_time(truth: Path, t: float, what: str, timeout: float = 60.0) -> None:
+    """Until the stub's vehicle time (its truth file) reaches t s; bounded by a generous wall timeout."""
+    wait_for(lambda: truth_time(truth) >= t, timeout, f"vehicle time {t:g} s ({what})")
 
 
 def truth_rows(path: Path) -> list[dict[str, str]]:

@@ -32,7 +32,9 @@ from tests.test_robustness_common import (
     sent_setpoints,
     tlog_records,
     truth_rows,
+    truth_time,
     wait_for,
+    wait_vehicle_time,
     write_scenario,
 )
 
@@ -71,7 +73,7 @@ def test_link_loss_5s_no_stale_commands_resume_per_policy(tmp_path: Path, resume
     max_age = cfg["safety"]["max_data_age"]
     with ServiceProcess(cfg, tmp_path) as svc, StubProcess(_stub_args(scenario, port, tmp_path)):
         wait_for(lambda: "setpoints: guidance" in svc.log(), 20, "guidance streaming")
-        time.sleep((t_fault + dur + 6.0) / SPEEDUP)
+        wait_vehicle_time(tmp_path / "truth.csv", t_fault + dur + 6.0, "6 s after the link is back")
         assert svc.stop() == 0
     recs = tlog_records(tmp_path)
     rx = [r.time_us / 1e6 for r in recs if r.link_number == LINK_AUTOPILOT]
@@ -105,12 +107,14 @@ def test_autopilot_reboot(tmp_path: Path) -> None:
     with ServiceProcess(cfg, tmp_path) as svc:
         with StubProcess(_stub_args(scenario, port, tmp_path, "truth1.csv")) as first:
             wait_for(lambda: "setpoints: guidance" in svc.log(), 20, "guidance streaming")
-            time.sleep(8.0 / SPEEDUP)
+            t_guided = truth_time(tmp_path / "truth1.csv")
+            wait_vehicle_time(tmp_path / "truth1.csv", t_guided + 8.0, "8 s of guidance")
             assert first.proc is not None
             first.proc.kill()  # the autopilot goes away at once, no goodbye
             t_kill = time.time()
         with StubProcess(_stub_args(scenario, port, tmp_path, "truth2.csv")):
-            time.sleep(12.0 / SPEEDUP)
+            wait_for(lambda: "silent for" in svc.log(), 30, "the service to relock on the new autopilot")
+            wait_vehicle_time(tmp_path / "truth2.csv", 12.0, "12 s of the rebooted autopilot")
             assert svc.proc is not None and svc.proc.poll() is None
             code = svc.stop()
     assert code == 0
@@ -140,7 +144,7 @@ def test_range_dropouts_and_outlier_bursts(tmp_path: Path) -> None:
     cfg = flight_config(port, tmp_path, scenario=scenario)
     with ServiceProcess(cfg, tmp_path) as svc, StubProcess(_stub_args(scenario, port, tmp_path)):
         wait_for(lambda: "setpoints: guidance" in svc.log(), 20, "guidance streaming")
-        time.sleep(27.0 / SPEEDUP)
+        wait_vehicle_time(tmp_path / "truth.csv", 27.0, "3 s after the long dropout")
         assert svc.stop() == 0
     s, log = svc.summary(), svc.log()
     assert s["handler_errors"] == 0 and s["setpoints_nonfinite"] == 0
@@ -246,9 +250,9 @@ def test_full_disk_for_tlogs_keeps_flying(tmp_path: Path, how: str) -> None:
         with ServiceProcess(cfg, tmp_path) as svc, UdpRelay(port) as relay, StubProcess(
                 _stub_args(scenario, relay.port, tmp_path)):
             wait_for(lambda: "setpoints: guidance" in svc.log(), 20, "guidance streaming")
-            time.sleep(6.0 / SPEEDUP)
+            wait_for(lambda: "tlog writing stopped" in svc.log(), 60, "the tlog to stop (disk full)")
             t_mid = time.monotonic()
-            time.sleep(6.0 / SPEEDUP)
+            time.sleep(6.0 / SPEEDUP)  # a window for the setpoint rate, on the service's (wall x K) clock
             assert svc.proc is not None and svc.proc.poll() is None
             late = [t for t in relay.setpoint_times if t > t_mid]
             code = svc.stop()

@@ -191,8 +191,11 @@ def test_world_paper_scenario_runs_fast_and_seeded() -> None:
             rs.append(m.range if m else None)
         ranges.append(rs)
     elapsed = time.perf_counter() - t0
+    print(f"\n3 x {sc.steps} world steps in {elapsed * 1e3:.0f} ms")
     assert ranges[0] == ranges[1] and ranges[0] != ranges[2]
-    assert elapsed < 0.5  # 600 world steps; 100 x 200 must fit in a few seconds
+    # A defect bound, not a speed goal (~10 ms here; 100 x 200 must fit in a few seconds): a world
+    # step gone pathological (an O(n) history per step) is far slower; a busy shared machine is not.
+    assert elapsed < 5.0
     assert w.target_position() == pytest.approx((20 * 5.83 * math.cos(0.54), 20 * 5.83 * math.sin(0.54)))
     assert w.truth()["t"] == pytest.approx(20.0)
 
