@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 
 from .mavserver import Endpoint, Link, TruthWriter, Vehicle
-from .scenario import ScenarioError, load_scenario
+from .scenario import Scenario, ScenarioError, load_scenario
 
 DEFAULT_CONNECT = "udpout:127.0.0.1:14540"
 MAX_LAG = 0.5  # s of real time: further behind than this, vehicle time slows instead of bursting
@@ -44,8 +44,8 @@ def build_parser(prog: str = "rangeloc-sim") -> argparse.ArgumentParser:
     return p
 
 
-async def run(args: argparse.Namespace, endpoints: list[Endpoint], range_endpoint: Endpoint | None) -> int:
-    scenario = load_scenario(args.scenario)
+async def run(args: argparse.Namespace, scenario: Scenario, endpoints: list[Endpoint],
+              range_endpoint: Endpoint | None) -> int:
     truth = TruthWriter(args.truth) if args.truth else None
 
     def log(text: str) -> None:
@@ -109,8 +109,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     try:
-        load_scenario(args.scenario)  # fail in one line before opening sockets
-        return asyncio.run(run(args, endpoints, range_endpoint))
+        scenario = load_scenario(args.scenario)  # fail in one line before opening sockets
+        return asyncio.run(run(args, scenario, endpoints, range_endpoint))
     except ScenarioError as exc:
         print(f"rangeloc-sim: {args.scenario}: {exc}", file=sys.stderr)
         return 2
