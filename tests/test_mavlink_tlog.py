@@ -147,7 +147,14 @@ asyncio.run(main())
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert p.stdout.readline().strip() == "written"
-        time.sleep(1.2)  # more than the flush interval after the last write
+        # the flush timer (1 s) runs in the child's loop: wait for its flush (bounded), not a fixed
+        # 1.2 s that a busy machine may overrun; the flush deadline itself is the test above's
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:
+            files = list(tmp_path.glob("*.tlog"))
+            if files and files[0].stat().st_size > 0 and len(list(read_tlog(files[0]))) == 30:
+                break
+            time.sleep(0.05)
     finally:
         p.kill()
         p.wait(timeout=10)

@@ -86,8 +86,12 @@ def setpoint(conn: Any, vn: float, ve: float, vd: float, yaw: float, mask: int =
     return send
 
 
-def rates(conn: Any, seconds: float) -> dict[tuple[int, str, int], float]:
-    """Messages per second of *vehicle* time (from their time_boot_ms) per (component, type, id)."""
+def rates(conn: Any, seconds: float, min_vehicle_s: float = 0.0) -> dict[tuple[int, str, int], float]:
+    """Messages per second of *vehicle* time (from their time_boot_ms) per (component, type, id).
+
+    Receives for `seconds` of real time, then on until the stamps span min_vehicle_s of vehicle time
+    (a stub slowed by a busy machine covers less vehicle time per wall second; a short span would
+    make the slow streams' counts too coarse for their tolerance), bounded in wall time."""
     stamps: dict[tuple[int, str, int], list[float]] = collections.defaultdict(list)
     boot: list[float] = []
 
@@ -99,13 +103,17 @@ def rates(conn: Any, seconds: float) -> dict[tuple[int, str, int], float]:
             boot.append(m.time_boot_ms / 1000.0)
 
     pump(conn, seconds, on)
+    bound = time.monotonic() + 4.0 * seconds + 10.0
+    while (not boot or max(boot) - min(boot) < min_vehicle_s) and time.monotonic() < bound:
+        pump(conn, 0.25, on)
     span = max(boot) - min(boot)
+    assert span >= min_vehicle_s, f"only {span:.1f} s of vehicle time in the stamps"
     return {k: len(v) / span for k, v in stamps.items()}
 
 
 def test_px4_streams_default_set_at_rates(stub_factory: Callable[..., Any]) -> None:
     _, conn = stub_factory(speedup=4.0)
-    r = rates(conn, 3.0)  # ~12 s of vehicle time
+    r = rates(conn, 3.0, min_vehicle_s=11.0)  # ~12 s of vehicle time
     want = {"HEARTBEAT": 1, "SYS_STATUS": 1, "ATTITUDE": 10, "LOCAL_POSITION_NED": 30,
             "GLOBAL_POSITION_INT": 5, "HOME_POSITION": 0.5, "EXTENDED_SYS_STATE": 1}
     for kind, hz in want.items():
@@ -190,7 +198,7 @@ def test_ardupilot_streams_only_what_was_asked(stub_factory: Callable[..., Any])
              M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1, M.MAVLINK_MSG_ID_HOME_POSITION: 1}
     for mid, hz in asked.items():
         assert command(conn, M.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz).result == M.MAV_RESULT_ACCEPTED
-    r = rates(conn, 3.0)
+    r = rates(conn, 3.0, min_vehicle_s=11.0)
     names = {mid: M.mavlink_map[mid].msgname for mid in asked}
     for mid, hz in asked.items():
         assert r[(1, names[mid], -1)] == pytest.approx(hz, rel=0.25), names[mid]
