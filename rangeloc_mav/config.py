@@ -221,6 +221,8 @@ class EstimatorConfig:
     inflate_hold: float = 10.0  # s: a second run of rejections this soon after an inflation restarts
     inflate_min_track: float = 5.0  # s a single EKF must track before a run of rejections may inflate it
     inflate_revert: int = 10  # ranges in a row the pre-inflation state accepts to go back to it (0 = never)
+    consistency_window: int = 20  # accepted ranges whose mean NIS the consistency monitor watches (0 = off)
+    consistency_nis: float = 3.0  # window mean NIS above this: the filter is wrong, restart with reinit_mode
     init: InitConfig = field(default_factory=InitConfig)
 
     def __post_init__(self) -> None:
@@ -239,6 +241,9 @@ class EstimatorConfig:
         require(self.inflate_min_track >= 0 and math.isfinite(self.inflate_min_track), "inflate_min_track",
                 "must be >= 0")
         require(self.inflate_revert >= 0, "inflate_revert", "must be >= 0")
+        require(self.consistency_window >= 0, "consistency_window", "must be >= 0")
+        require(self.consistency_nis > 1.0 and math.isfinite(self.consistency_nis), "consistency_nis",
+                "must be > 1 (the expected mean NIS) and finite")
         require(0 <= self.batch_window <= 30 and math.isfinite(self.batch_window), "batch_window",
                 "must be in [0, 30] s")
 

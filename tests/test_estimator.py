@@ -116,7 +116,9 @@ def test_gated_update_leaves_state_and_health_detects_problems() -> None:
 
 
 def _started_tracker() -> TargetTracker:
-    cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0)
+    # converged_radius 5 m: the 40 m circle about the target holds the position sigma at 3.6-3.9 m,
+    # and only a filter that has been converged for inflate_min_track s is inflated (not restarted)
+    cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0, converged_radius=5.0)
     tr = TargetTracker(cfg)
     assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
     return tr

@@ -9,7 +9,11 @@ Re-initialisation rules (the new filter starts from the measurement being proces
 - a gap longer than `max_predict_gap` since the filter's time: the prediction would be
   meaningless, restart;
 - `max_consecutive_rejections` gate rejections in a row: the filter, not the sensor, is wrong;
-- an unhealthy filter after an update (NaN/inf, not SPD, collapsed or exploded covariance).
+- an unhealthy filter after an update (NaN/inf, not SPD, collapsed or exploded covariance);
+- the consistency monitor: the mean NIS of the single EKF's last `consistency_window` accepted
+  ranges above `consistency_nis` (a filter that fits its ranges has mean NIS 1). A confidently
+  wrong filter (a wrong mode of the start, sigma collapsing on a phantom) keeps accepting ranges
+  it fits worse and worse long before a run of gate rejections says so.
 A restart uses `init.reinit_mode` (default `ring`, around the current range); `prior` re-uses the
 configured prior. The very first start uses `init.mode`. Wherever `prior` is asked for but
 `init.position` is None, the tracker falls back to `ring`: there is nothing else to start from.
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,8 +78,10 @@ class TargetTracker:
         self._shadow_run = 0  # ranges in a row the shadow accepted
         self._inflated_at = -math.inf
         self._single_since = math.inf  # when the current single EKF started (prior start or collapse)
+        self._converged_since = math.inf  # when the single EKF's estimate first was converged
         self._run_started = math.inf  # time of the first rejection of the current run
         self._consecutive_rejections = 0
+        self._nis: deque[float] = deque(maxlen=max(1, self.config.consistency_window))
         self.accepted = 0
         self.rejected = 0
         self.rejections_by_reason: dict[str, int] = {}
@@ -134,7 +141,8 @@ class TargetTracker:
             t = time_s
         sigma2 = p[0, 0] + p[1, 1]
         healthy = healthy and bool(np.isfinite(x).all()) and sigma2 <= self.config.max_position_sigma**2
-        converged = healthy and math.sqrt(max(sigma2, 0.0)) < self.config.converged_radius
+        converged = (healthy and math.sqrt(max(sigma2, 0.0)) < self.config.converged_radius
+                     and self._consistent())
         return Estimate(
             time_s=float(t),
             position=(float(x[0]), float(x[1])),
@@ -143,6 +151,20 @@ class TargetTracker:
             healthy=healthy,
             converged=converged,
         )
+
+    def mean_nis(self) -> float | None:
+        """Mean NIS of the single EKF's last accepted ranges (at most `consistency_window`; None
+        before any, while the ring bank runs or with the monitor off)."""
+        if self.config.consistency_window <= 0 or not self._nis or self._bank is not None:
+            return None
+        return sum(self._nis) / len(self._nis)
+
+    def _consistent(self) -> bool:
+        """False while the NIS window (at least half full) says the filter does not fit its ranges."""
+        n = self.config.consistency_window
+        if n <= 0 or len(self._nis) < max(1, n // 2) or self._bank is not None:
+            return True
+        return sum(self._nis) / len(self._nis) <= self.config.consistency_nis
 
     # --- the step -----------------------------------------------------------------------------
 
@@ -197,8 +219,20 @@ class TargetTracker:
                 log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", m.time_s, len(self._bank))
                 self._ekf, self._bank = single, None
                 self._single_since = m.time_s
+                self._nis.clear()
+        elif cfg.consistency_window > 0:
+            self._nis.append(nis)
+            if len(self._nis) == cfg.consistency_window:
+                mean = sum(self._nis) / cfg.consistency_window
+                if mean > cfg.consistency_nis:
+                    return self._start(m, obs, sigma, cfg.init.reinit_mode,
+                                       f"inconsistent: mean NIS {mean:.1f} over the last "
+                                       f"{cfg.consistency_window} ranges")
         self.accepted += 1
-        return TrackerUpdate(True, None, self._estimate(None), False)
+        est = self._estimate(None)
+        if est is not None and est.converged and self._bank is None and self._converged_since == math.inf:
+            self._converged_since = m.time_s
+        return TrackerUpdate(True, None, est, False)
 
     def _can_inflate(self, time_s: float) -> bool:
         """Inflate only a filter that had earned it: one that tracked on its own (accepting the
@@ -209,7 +243,8 @@ class TargetTracker:
         cfg = self.config
         return (cfg.rejection_recovery == "inflate" and self._ekf is not None
                 and time_s - self._inflated_at > cfg.inflate_hold
-                and self._run_started - self._single_since >= cfg.inflate_min_track)
+                and self._run_started - self._single_since >= cfg.inflate_min_track
+                and self._run_started - self._converged_since >= cfg.inflate_min_track)
 
     def _inflate(self, m: RangeMeasurement, obs: tuple[float, float], sigma: float) -> TrackerUpdate:
         """A run of rejections from a single EKF: the target manoeuvred, or the sensor sends a burst
@@ -231,6 +266,8 @@ class TargetTracker:
                   self._consecutive_rejections + 1)
         self._inflated_at = m.time_s
         self._consecutive_rejections = 0
+        self._converged_since = math.inf
+        self._nis.clear()
         self._batch = None
         self._shadow = ekf.copy() if self.config.inflate_revert > 0 else None
         self._shadow_run = 0
@@ -266,6 +303,7 @@ class TargetTracker:
                   self._shadow_run)
         self._ekf, self._shadow = self._shadow, None
         self._consecutive_rejections = 0
+        self._nis.clear()
         self._inflated_at = -math.inf  # the inflation was spent on a transient: a later run may inflate
         self.last_reinit_reason = "outlier run over: back to the track kept before the inflation"
         self.accepted += 1
@@ -305,9 +343,11 @@ class TargetTracker:
             self.last_reinit_reason = reinit_reason
             log.debug("re-initialising at t=%.3f: %s", m.time_s, reinit_reason)
         self._consecutive_rejections = 0
+        self._nis.clear()
         self._batch = None
         self._shadow = None
         self._single_since = m.time_s
+        self._converged_since = math.inf
         if mode == "prior" and cfg.init.position is not None:
             self._bank = None
             self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order, cfg.iterations)

@@ -1,0 +1,84 @@
+"""The start that goes confidently wrong: slow-observer-crossing, band, the runs that diverged.
+
+A 2.4-sigma prior draw (run 37: 36 m off) makes the batch start's Gauss-Newton MAP settle on a wrong
+mode of the range-only posterior (the target closing radially from the wrong side); its covariance,
+the local curvature, says 7-9 m while the error is 75-90 m, and the sigma collapses to ~1.3 m as the
+observer closes on the phantom. The filter still accepts most ranges (NIS 2-16, under the 15.1 gate)
+for seconds. The consistency monitor (mean NIS of the last 20 accepted ranges above 3) restarts it
+from a ring; a run of rejections from a filter that never converged restarts instead of inflating
+(run 65). Before the fix: 84 m (run 37) and 56 m (run 65) off at 15 s with a sigma of 2-5 m.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rangeloc_sim.scenario import load_scenario
+
+from rangeloc_mav.config import EstimatorConfig, InitConfig
+from rangeloc_mav.estimation import TargetTracker
+from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
+
+SCENARIO = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "slow-observer-crossing.yaml"
+
+
+@pytest.mark.parametrize(("run", "recovered_by"), [(37, 5.0), (65, None)])
+def test_crossing_divergent_starts_recover_and_are_never_confidently_wrong(
+        run: int, recovered_by: float | None) -> None:
+    """Run 37 restarts at 7.2 s and is 2 m off at 16 s; run 65 restarts at 11 s and is still in
+    its ring bank at 16 s (error and sigma both ~80 m: wrong, but it says so)."""
+    sc = dataclasses.replace(load_scenario(SCENARIO), duration=16.0)
+    rec = run_closed_loop(sc, "band", run_seed(0, run))
+    err = rec.error_m
+    sigma = np.sqrt(rec.covariance[:, 0, 0] + rec.covariance[:, 1, 1])
+    late = rec.time_s >= 12.0
+    wrong = late & (err > 10.0) & (err > 4.0 * sigma)
+    print(f"run {run}: error at 16 s {err[-1]:.2f} m, sigma {sigma[-1]:.2f} m, "
+          f"max error/sigma from 12 s {np.max(err[late] / sigma[late]):.2f}")
+    assert not wrong.any(), f"confidently wrong at t = {rec.time_s[wrong][:5]} (error {err[wrong][:5]})"
+    if recovered_by is not None:
+        assert err[-1] < recovered_by
+
+
+def _circle(t: float) -> tuple[float, float]:
+    return (40.0 * math.cos(0.25 * t), 40.0 * math.sin(0.25 * t))
+
+
+def test_consistency_monitor_restarts_a_filter_that_fits_its_ranges_badly() -> None:
+    """Ranges 3 sigma off the filter's track (NIS ~9 each: every one passes the 15.1 gate, so the
+    rejection rule never fires): after consistency_window of them the mean NIS says the filter is
+    wrong and the tracker restarts from a ring, within one window."""
+    init = InitConfig(mode="prior", position=(0.0, 0.0), position_sigma=0.5, velocity_sigma=0.05)
+    cfg = EstimatorConfig(init=init, q=1e-6, batch_window=0.0, converged_radius=5.0)
+    tr = TargetTracker(cfg)
+    assert tr.process(RangeMeasurement(0.0, 40.0), _circle(0.0)).accepted
+    for k in range(1, 31):  # consistent ranges: converged
+        u = tr.process(RangeMeasurement(0.1 * k, 40.0), _circle(0.1 * k))
+    assert u.estimate.converged and tr.mean_nis() < 1.0
+    for k in range(31, 31 + cfg.consistency_window):
+        t = 0.1 * k
+        f = tr.filter
+        c = _circle(t)
+        x, p = f.predicted(t)
+        s = float(np.array([*(x[:2] - c) / math.hypot(*(x[:2] - c))]) @ p[:2, :2]
+                  @ ((x[:2] - c) / math.hypot(*(x[:2] - c)))) + cfg.sigma_r**2
+        z = math.hypot(*(x[:2] - c)) + 3.0 * math.sqrt(s)
+        u = tr.process(RangeMeasurement(t, z), c)
+        assert u.accepted
+        if u.reinitialised:
+            break
+    assert tr.mode == "ring" and u.reinitialised
+    assert tr.last_reinit_reason.startswith("inconsistent: mean NIS")
+
+
+def test_monitor_off_keeps_the_old_behaviour() -> None:
+    sc = dataclasses.replace(load_scenario(SCENARIO), duration=16.0)
+    from rangeloc_mav.evaluation.closed_loop import estimator_config
+    ecfg = dataclasses.replace(estimator_config(sc), consistency_window=0)
+    rec = run_closed_loop(sc, "band", run_seed(0, 37), estimator=ecfg)
+    assert rec.error_m[-1] > 20.0  # the failure the monitor removes is real (42.8 m)
