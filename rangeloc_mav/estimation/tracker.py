@@ -77,11 +77,13 @@ class TargetTracker:
         self._shadow: RangeEKF | None = None  # the state kept from before an inflation (see _inflate)
         self._shadow_run = 0  # ranges in a row the shadow accepted
         self._inflated_at = -math.inf
+        self._widened_at = -math.inf  # when the consistency monitor last widened (see _widen)
         self._single_since = math.inf  # when the current single EKF started (prior start or collapse)
         self._converged_since = math.inf  # when the single EKF's estimate first was converged
         self._run_started = math.inf  # time of the first rejection of the current run
         self._consecutive_rejections = 0
         self._nis: deque[float] = deque(maxlen=max(1, self.config.consistency_window))
+        self._nis_t: deque[float] = deque(maxlen=max(1, self.config.consistency_window))
         self.accepted = 0
         self.rejected = 0
         self.rejections_by_reason: dict[str, int] = {}
@@ -220,14 +222,19 @@ class TargetTracker:
                 self._ekf, self._bank = single, None
                 self._single_since = m.time_s
                 self._nis.clear()
+                self._nis_t.clear()
         elif cfg.consistency_window > 0:
             self._nis.append(nis)
+            self._nis_t.append(m.time_s)
             if len(self._nis) == cfg.consistency_window:
                 mean = sum(self._nis) / cfg.consistency_window
                 if mean > cfg.consistency_nis:
-                    return self._start(m, obs, sigma, cfg.init.reinit_mode,
-                                       f"inconsistent: mean NIS {mean:.1f} over the last "
-                                       f"{cfg.consistency_window} ranges")
+                    why = f"inconsistent: mean NIS {mean:.1f} over the last {cfg.consistency_window} ranges"
+                    if not self._can_widen(m.time_s):
+                        return self._start(m, obs, sigma, cfg.init.reinit_mode, why)
+                    self._widen(m, why)
+                    self.accepted += 1
+                    return TrackerUpdate(True, None, self._estimate(None), True)
         self.accepted += 1
         est = self._estimate(None)
         if est is not None and est.converged and self._bank is None and self._converged_since == math.inf:
@@ -245,6 +252,42 @@ class TargetTracker:
                 and time_s - self._inflated_at > cfg.inflate_hold
                 and self._run_started - self._single_since >= cfg.inflate_min_track
                 and self._run_started - self._converged_since >= cfg.inflate_min_track)
+
+    def _can_widen(self, time_s: float) -> bool:
+        """The consistency monitor widens (keeps the state) instead of restarting a filter that had
+        been converged for `inflate_min_track` s when its NIS window began, and was not widened by
+        the monitor within `inflate_hold` s. A target manoeuvre raises a constant-velocity
+        filter's NIS legitimately (faults-demo at 50 s: mean NIS 3.0 four seconds later, 11 m
+        behind); a ring restart there throws a good track away. A wrong mode of the start
+        (slow-observer-crossing runs 37, 65, 97) was never converged that long, and restarts."""
+        cfg = self.config
+        if cfg.rejection_recovery != "inflate" or self._ekf is None or not self._nis_t:
+            return False
+        began = self._nis_t[0]
+        return (time_s - self._widened_at > cfg.inflate_hold
+                and began - self._single_since >= cfg.inflate_min_track
+                and began - self._converged_since >= cfg.inflate_min_track)
+
+    def _widen(self, m: RangeMeasurement, why: str) -> None:
+        """The monitor's answer for an established filter: an unmodelled velocity change within the
+        window, sized by `init.velocity_sigma` sv over the window's span T:
+            P <- P + diag((sv T)^2, (sv T)^2, sv^2, sv^2)
+        (the range has already updated the filter). Counts as a re-initialisation, reason
+        "inconsistent: ... (covariance widened)". `converged_since` is kept: the track stays an
+        established one, so an outlier burst right after the manoeuvre still inflates with the shadow."""
+        ekf = self._ekf
+        assert ekf is not None
+        self.reinitialisations += 1
+        self.last_reinit_reason = f"{why} (covariance widened)"
+        log.debug("widening the covariance at t=%.3f: %s", m.time_s, why)
+        span = max(self._nis_t[-1] - self._nis_t[0], 0.0)
+        sv = self.config.init.velocity_sigma
+        dp = sv * span
+        ekf.kf.P = ekf.P + np.diag([dp * dp, dp * dp, sv * sv, sv * sv])
+        self._widened_at = m.time_s
+        self._nis.clear()
+        self._nis_t.clear()
+        self._batch = None
 
     def _inflate(self, m: RangeMeasurement, obs: tuple[float, float], sigma: float) -> TrackerUpdate:
         """A run of rejections from a single EKF: the target manoeuvred, or the sensor sends a burst
@@ -268,6 +311,7 @@ class TargetTracker:
         self._consecutive_rejections = 0
         self._converged_since = math.inf
         self._nis.clear()
+        self._nis_t.clear()
         self._batch = None
         self._shadow = ekf.copy() if self.config.inflate_revert > 0 else None
         self._shadow_run = 0
@@ -304,6 +348,7 @@ class TargetTracker:
         self._ekf, self._shadow = self._shadow, None
         self._consecutive_rejections = 0
         self._nis.clear()
+        self._nis_t.clear()
         self._inflated_at = -math.inf  # the inflation was spent on a transient: a later run may inflate
         self.last_reinit_reason = "outlier run over: back to the track kept before the inflation"
         self.accepted += 1
@@ -344,6 +389,7 @@ class TargetTracker:
             log.debug("re-initialising at t=%.3f: %s", m.time_s, reinit_reason)
         self._consecutive_rejections = 0
         self._nis.clear()
+        self._nis_t.clear()
         self._batch = None
         self._shadow = None
         self._single_since = m.time_s
