@@ -223,6 +223,7 @@ class EstimatorConfig:
     inflate_revert: int = 10  # ranges in a row the pre-inflation state accepts to go back to it (0 = never)
     consistency_window: int = 20  # accepted ranges whose mean NIS the consistency monitor watches (0 = off)
     consistency_nis: float = 3.0  # window mean NIS above this: the filter is wrong, restart with reinit_mode
+    widen_min_track: float = 10.0  # s converged before the NIS window for the monitor to widen, not restart
     init: InitConfig = field(default_factory=InitConfig)
 
     def __post_init__(self) -> None:
@@ -240,6 +241,7 @@ class EstimatorConfig:
         require(self.inflate_hold >= 0 and math.isfinite(self.inflate_hold), "inflate_hold", "must be >= 0")
         require(self.inflate_min_track >= 0 and math.isfinite(self.inflate_min_track), "inflate_min_track",
                 "must be >= 0")
+        require(self.widen_min_track >= 0, "widen_min_track", "must be >= 0 (inf = always restart)")
         require(self.inflate_revert >= 0, "inflate_revert", "must be >= 0")
         require(self.consistency_window >= 0, "consistency_window", "must be >= 0")
         require(self.consistency_nis > 1.0 and math.isfinite(self.consistency_nis), "consistency_nis",

@@ -5,7 +5,7 @@ faults-demo, band, seed 1, run 0 (before the fix): the target turns at 50 s (hea
 ranges reaches 3.0 at 54.4 s. The consistency monitor restarted it from a ring (error 11 -> 40-58 m);
 the outlier burst at 60 s then hit the ring bank (a run of rejections: restart again at 61.9 s), the
 bank collapsed onto a phantom 28 m off (sigma 3 m) and the run ended 26.5 m off, with 4 restarts.
-Now an established filter (converged for `inflate_min_track` s when its NIS window began) is widened
+Now an established filter (converged for `widen_min_track` s when its NIS window began) is widened
 instead; the burst is then handled by the inflation and its shadow, and the run is 1.9 m off at 66 s.
 """
 
@@ -78,3 +78,14 @@ def test_monitor_widens_an_established_filter_after_a_manoeuvre() -> None:
     tr = _run(dataclasses.replace(cfg, rejection_recovery="restart"), 16.5)
     assert tr.reinitialisations >= 1 and tr.last_reinit_reason.startswith("inconsistent")
     assert not tr.last_reinit_reason.endswith("(covariance widened)")
+
+
+def test_a_short_lived_collapse_onto_a_phantom_is_restarted_not_widened() -> None:
+    """slow-observer-crossing, band, seed 0, run 86: the ring bank collapses at ~51 s onto a phantom
+    20 m off with a sigma of 1.5 m; the monitor fires at 58.3 s, 5.4 s after it converged. Widening
+    it (with the 5 s of `inflate_min_track`) left it 19.9 m off at 60 s; restarted (it had not been
+    converged for `widen_min_track`), 1.7 m."""
+    crossing = SCENARIO.with_name("slow-observer-crossing.yaml")
+    rec = run_closed_loop(load_scenario(crossing), "band", run_seed(0, 86))
+    print(f"run 86: error at 60 s {rec.error_m[-1]:.2f} m")
+    assert rec.error_m[-1] < 10.0

@@ -13,7 +13,9 @@ Re-initialisation rules (the new filter starts from the measurement being proces
 - the consistency monitor: the mean NIS of the single EKF's last `consistency_window` accepted
   ranges above `consistency_nis` (a filter that fits its ranges has mean NIS 1). A confidently
   wrong filter (a wrong mode of the start, sigma collapsing on a phantom) keeps accepting ranges
-  it fits worse and worse long before a run of gate rejections says so.
+  it fits worse and worse long before a run of gate rejections says so. A filter that had been
+  converged for `widen_min_track` s when the window began is widened instead (a target manoeuvre
+  raises a constant-velocity filter's NIS legitimately; see _widen), once per `inflate_hold`.
 A restart uses `init.reinit_mode` (default `ring`, around the current range); `prior` re-uses the
 configured prior. The very first start uses `init.mode`. Wherever `prior` is asked for but
 `init.position` is None, the tracker falls back to `ring`: there is nothing else to start from.
@@ -255,18 +257,20 @@ class TargetTracker:
 
     def _can_widen(self, time_s: float) -> bool:
         """The consistency monitor widens (keeps the state) instead of restarting a filter that had
-        been converged for `inflate_min_track` s when its NIS window began, and was not widened by
+        been converged for `widen_min_track` s when its NIS window began, and was not widened by
         the monitor within `inflate_hold` s. A target manoeuvre raises a constant-velocity
         filter's NIS legitimately (faults-demo at 50 s: mean NIS 3.0 four seconds later, 11 m
-        behind); a ring restart there throws a good track away. A wrong mode of the start
-        (slow-observer-crossing runs 37, 65, 97) was never converged that long, and restarts."""
+        behind; those filters had been converged for 32-44 s); a ring restart there throws a good
+        track away. A wrong mode of the start or a collapse onto a phantom was converged for a few
+        seconds only (slow-observer-crossing run 86: 5.4 s, 20 m off with sigma 1.5 m), and
+        restarts: `widen_min_track` (10 s) is stricter than `inflate_min_track` (5 s)."""
         cfg = self.config
         if cfg.rejection_recovery != "inflate" or self._ekf is None or not self._nis_t:
             return False
         began = self._nis_t[0]
         return (time_s - self._widened_at > cfg.inflate_hold
-                and began - self._single_since >= cfg.inflate_min_track
-                and began - self._converged_since >= cfg.inflate_min_track)
+                and began - self._single_since >= cfg.widen_min_track
+                and began - self._converged_since >= cfg.widen_min_track)
 
     def _widen(self, m: RangeMeasurement, why: str) -> None:
         """The monitor's answer for an established filter: an unmodelled velocity change within the
