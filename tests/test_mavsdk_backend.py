@@ -111,7 +111,14 @@ def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) ->
     # yaw: degrees into MAVSDK, radians on the wire, equal to what the law commanded
     wire = [m.yaw for m in setpoints]
     assert all(abs(y) <= math.pi + 1e-6 for y in wire)
-    cmds = [d for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg)) is not None]
+    # The last decisions before SIGTERM may never reach the wire (MAVSDK sends through mavsdk_server,
+    # a separate process, and the tlog closes at the stop): compare the last 20 decisions logged at
+    # least 0.5 s (wall) before the last setpoint on the wire, not the last 20 of all (a race at the end).
+    recs = list(read_tlog(r["tlog"]))
+    last_wire_us = max(rec.time_us for rec in recs if rec.link_number == LINK_SENT
+                       and rec.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
+    cmds = [d for rec in recs if rec.time_us < last_wire_us - 500_000
+            and (d := mm.decode_decision_record(rec.msg)) is not None]
     flown = [d.yaw for d in cmds[-20:]]
     assert flown and all(any(abs(math.remainder(y - w, 2 * math.pi)) < 1e-4 for w in wire) for y in flown)
     conn = mavutil.mavlink_connection(r["tlog"])
@@ -131,7 +138,9 @@ def test_pilot_mode_change_stops_setpoints_and_no_reengage(autopilot: str, mode:
     data["faults"] = [{"time": fault_t, "kind": "pilot_mode", "mode": mode}]
     scenario = tmp_path / "scenario.yaml"
     scenario.write_text(yaml.safe_dump(data))
-    r = fly(tmp_path, autopilot, scenario=scenario, duration=22.0)
+    # duration is vehicle time after engaging (demo.fly): the flight ends >= 2 s of vehicle time past
+    # the fault whenever it engaged
+    r = fly(tmp_path, autopilot, scenario=scenario, duration=fault_t + 2.0)
     sent = sent_with_vehicle_time(r["tlog"])
     setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert setpoints and min(setpoints) < fault_t - 5  # it was commanding before
