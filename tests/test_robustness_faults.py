@@ -81,8 +81,10 @@ def test_link_loss_5s_no_stale_commands_resume_per_policy(tmp_path: Path, resume
     assert len(gaps) == 1, gaps  # the link loss, seen in the tlog
     lost, back = gaps[0]
     sps = [r.time_us / 1e6 for r in sent_setpoints(recs)]
-    # data age limit in wall time, plus one supervisor tick and scheduling slack
-    limit = lost + max_age / SPEEDUP + 0.05
+    # data age limit in wall time: the send path itself refuses once the data is older (no supervisor
+    # tick to wait for); 10 ms for the service clock re-anchoring on a later message than the last
+    # position (stub lag) and tlog time.time() against the service's monotonic clock
+    limit = lost + max_age / SPEEDUP + 0.01
     late = [t - lost for t in sps if limit < t < back]
     assert not late, f"setpoints {late} s after the last data"
     assert any(lost - 0.5 < t <= lost for t in sps)  # it was streaming right up to the loss

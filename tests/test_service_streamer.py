@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import asyncio
+import heapq
 import itertools
 import math
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
+from rangeloc_mav.config import AppConfig, EngagementConfig, SafetyConfig, from_mapping
+from rangeloc_mav.service.app import Service
 from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer, make_setpoint
-from rangeloc_mav.service.supervisor import Stream
+from rangeloc_mav.service.supervisor import State, Stream, Supervisor
 
 ALT = AltitudeHold(altitude=15.0, gain=0.5, max_vd=1.5)
 
@@ -126,3 +131,117 @@ def test_hold_yaw_is_captured_when_the_stream_starts(stream: Stream) -> None:
 
     sent = run_stream(script, 0.1)
     assert all(sp.yaw == 1.0 for _, sp in sent)
+
+
+# --- the send path's own data-age check --------------------------------------------------------
+
+
+class FakeHandle:
+    def __init__(self) -> None:
+        self.cancelled = False
+
+    def cancel(self) -> None:
+        self.cancelled = True
+
+
+class FakeLoop:
+    """call_at/time on a virtual clock: timers run in time order (ties in scheduling order)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self._timers: list[tuple[float, int, FakeHandle, Callable[[], None]]] = []
+        self._seq = itertools.count()
+
+    def time(self) -> float:
+        return self.t
+
+    def call_at(self, when: float, cb: Callable[[], None]) -> FakeHandle:
+        h = FakeHandle()
+        heapq.heappush(self._timers, (when, next(self._seq), h, cb))
+        return h
+
+    def run_until(self, t_end: float) -> None:
+        while self._timers and self._timers[0][0] <= t_end:
+            when, _, h, cb = heapq.heappop(self._timers)
+            if not h.cancelled:
+                self.t = when
+                cb()
+        self.t = t_end
+
+    def pending(self) -> int:
+        return sum(not h.cancelled for _, _, h, _ in self._timers)
+
+
+@pytest.mark.parametrize("stale", ["position", "range"])
+def test_a_send_due_after_max_data_age_before_the_next_tick_sends_nothing(stale: str) -> None:
+    """Supervisor ticks every 0.25 s, setpoints at 16 Hz (every 0.0625 s), max_data_age 0.5 s. The
+    last `stale` data is at t = 0: the tick at 0.5 still sees it fresh (age == max), the send due at
+    0.5625 must not leave, and the supervisor is in failsafe from 0.5625, not from the tick at 0.75."""
+    loop = FakeLoop()
+    safety = SafetyConfig(max_data_age=0.5, link_timeout=3.0)
+    sup = Supervisor(EngagementConfig(), safety, altitude=ALT.altitude)
+    sent: list[float] = []
+
+    def send(sp: Setpoint) -> bool:
+        sent.append(loop.time())
+        return True
+
+    def apply(actions: list[Any]) -> None:  # what Service._apply does with the stream
+        streamer.set_stream(sup.stream)
+
+    streamer = SetpointStreamer(send, 16.0, ALT, loop=loop, clock=loop.time,  # type: ignore[arg-type]
+                                may_send=sup.may_stream, on_refused=lambda now: apply(sup.send_refused(now)))
+
+    def tick() -> None:
+        apply(sup.tick(loop.time()))
+        if loop.time() < 1.0:
+            loop.call_at(loop.time() + 0.25, tick)
+
+    def fresh_other() -> None:  # the other data keeps flowing
+        t = loop.time()
+        apply(sup.range_received(t) if stale == "position" else sup.position(t, 0.0, 0.0, ALT.altitude))
+        loop.call_at(t + 0.1, fresh_other)
+
+    apply(sup.heartbeat(0.0, flavour="px4", mode_ours=True, armed=True, mode_name="OFFBOARD"))
+    apply(sup.position(0.0, 0.0, 0.0, ALT.altitude))
+    apply(sup.range_received(0.0))
+    apply(sup.estimate(0.0, valid=True, converged=True))
+    streamer.set_command((1.0, 0.0), 0.0)
+    assert (sup.state, streamer.stream) == (State.TRACKING, Stream.GUIDANCE)
+    loop.call_at(0.25, tick)
+    loop.call_at(0.1, fresh_other)
+    loop.run_until(1.2)
+
+    assert sent and max(sent) == 0.5, sent  # the send at 0.5 (age == max) was the last one
+    assert streamer.refused == 1 and streamer.stream == Stream.NONE
+    fs = [c for c in sup.changes if c.new == State.FAILSAFE]
+    assert len(fs) == 1 and fs[0].time == 0.5625 and stale in fs[0].reason, sup.changes
+    assert sup.state == State.FAILSAFE
+
+
+def test_the_service_gates_its_streamer_on_its_supervisor_in_the_service_clock() -> None:
+    """Service wiring: the streamer asks supervisor.may_stream(service.now()) and a refusal goes to
+    the supervisor (failsafe, STATUSTEXT) with nothing sent, even from inside _apply."""
+    cfg = from_mapping(AppConfig, {"logging": {"tlog_dir": None}, "link": {"url": "udpin:127.0.0.1:9"}})
+
+    async def main() -> tuple[Service, list[Any]]:
+        svc = Service(cfg, install_signals=False)
+        out: list[Any] = []
+        svc._send = lambda msg: out.append(msg) or True  # type: ignore[method-assign]
+        sup, t = svc.supervisor, svc.now() - 10.0 * cfg.safety.max_data_age  # data long gone by now
+        sup.heartbeat(svc.now(), flavour="px4", mode_ours=True, armed=True, mode_name="OFFBOARD")
+        sup.position(t, 0.0, 0.0, cfg.guidance.altitude)
+        sup.range_received(t)
+        acts = sup.estimate(t, valid=True, converged=True)  # decided at t: tracking, guidance
+        assert sup.stream == Stream.GUIDANCE
+        svc._apply(acts)  # the stream starts, its first send is refused: stop at once
+        await asyncio.sleep(0.05)
+        return svc, out
+
+    svc, out = asyncio.run(main())
+    assert svc.streamer.sent == 0 and svc.streamer.refused == 1 and svc.streamer.stream == Stream.NONE
+    assert (svc.supervisor.state, svc.supervisor.stream) == (State.FAILSAFE, Stream.NONE)
+    assert not [m for m in out if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    texts = [m.text for m in out if m.get_type() == "STATUSTEXT"]
+    assert texts[-1].startswith("rangeloc: failsafe"), texts  # recorded after the outer change
+    assert svc.summary()["setpoints_refused"] == 1

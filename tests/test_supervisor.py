@@ -136,6 +136,43 @@ def test_stale_data_while_engaged_is_failsafe_and_latches(stale: str) -> None:
     assert s.stream == Stream.NONE
 
 
+@pytest.mark.parametrize("stale", ["position", "range"])
+def test_may_stream_is_the_data_age_rule_and_a_refused_send_stops_at_once(stale: str) -> None:
+    """may_stream(now) is pure (no state change, no latch) and says no exactly when the data is
+    older than max_data_age; send_refused(now) then gives failsafe at that time, not a tick later."""
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    if stale == "position":
+        s.range_received(0.25)
+    else:
+        s.position(0.25, 0.0, 0.0, ALT)
+    assert s.may_stream(0.5) and s.may_stream(SAFETY.max_data_age)  # age == max: still fresh
+    assert not s.may_stream(0.5001) and not s.may_stream(0.6)
+    assert (s.state, s.stream, s.latched, s.changes[-1].time) == (State.TRACKING, Stream.GUIDANCE, None, 0.0)
+    acts = s.send_refused(0.5001)
+    (c,) = changes(acts)
+    assert (c.old, c.new, c.time) == (State.TRACKING, State.FAILSAFE, 0.5001)
+    assert stale in c.reason and (s.stream, s.latched) == (Stream.NONE, "failsafe")
+
+
+def test_may_stream_says_no_once_the_link_is_lost() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    s.position(3.1, 0.0, 0.0, ALT)
+    s.range_received(3.1)  # data flowing, heartbeats gone for link_timeout
+    assert s.may_stream(3.0) and not s.may_stream(3.05)
+    s.send_refused(3.05)
+    assert (s.state, s.stream, s.reason) == (State.FAILSAFE, Stream.NONE, "link lost")
+
+
+def test_standby_hold_offer_is_refused_without_a_latch() -> None:
+    s = make()
+    feed(s, 0.0, mode_ours=False)  # PX4 standby: hold offer
+    assert s.stream == Stream.HOLD and not s.may_stream(0.6)
+    s.send_refused(0.6)
+    assert (s.state, s.stream, s.latched) == (State.STANDBY, Stream.NONE, None)
+
+
 def test_resume_after_failsafe_when_configured() -> None:
     s = make(resume_after_failsafe=True)
     feed(s, 0.0, mode_ours=True, converged=True)

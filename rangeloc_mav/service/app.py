@@ -122,6 +122,7 @@ class Service:
         self.streamer = SetpointStreamer(
             self._send_setpoint, g.setpoint_rate,
             AltitudeHold(g.altitude, g.altitude_gain, g.max_vertical_speed), time_scale=config.time_scale,
+            clock=self.now, may_send=self.supervisor.may_stream, on_refused=self._on_send_refused,
         )
         self.gate = WatchdogGate(HealthPolicy(link_stale_s=max(15.0, 3 * config.safety.link_timeout)))
         self.tlog: TlogWriter | None = None
@@ -145,6 +146,8 @@ class Service:
         self._stop_reason = "stopped"
         self._tasks: list[asyncio.Task[None]] = []
         self._vehicle_time: tuple[float, float] | None = None  # (time_boot_ms / 1000, monotonic)
+        self._pending: list[Any] = []  # supervisor actions not carried out yet (_apply)
+        self._applying = False
 
     # --- clock --------------------------------------------------------------------------------
 
@@ -291,6 +294,7 @@ class Service:
             "setpoints_sent": self.streamer.sent,
             "setpoints_nonfinite": self.streamer.nonfinite,
             "setpoint_send_failed": self.streamer.send_failed,
+            "setpoints_refused": self.streamer.refused,
             "max_abs_turn_rate_rad_s": self.max_abs_turn_rate,
             "commands_sent": dict(self.commands_sent),
             "messages_rejected": dict(self.filter.rejections),
@@ -455,6 +459,10 @@ class Service:
         msg = mm.velocity_setpoint(ms, ap.system_id, ap.component_id, sp.vn, sp.ve, sp.vd, sp.yaw)
         return self._send(msg)
 
+    def _on_send_refused(self, now: float) -> None:
+        """A due setpoint found the data too old (or the link lost): the supervisor stops now."""
+        self._apply(self.supervisor.send_refused(now))
+
     def _status_line(self) -> str:
         return f"{self.supervisor.state}: {self.supervisor.reason}"
 
@@ -476,29 +484,43 @@ class Service:
                                                                   self.supervisor.reason == "link lost"))
 
     def _apply(self, actions: list[Any]) -> None:
-        """Carry out the supervisor's decisions: the stream first (stopping is never delayed)."""
+        """Carry out the supervisor's decisions: the stream first (stopping is never delayed).
+
+        set_stream may send, and a refused send calls back here (_on_send_refused): that inner
+        call stops the stream at once and queues its actions behind the outer ones, so state
+        changes are logged and recorded in the order they happened."""
+        self._pending.extend(actions)
         self.streamer.set_stream(self.supervisor.stream)
+        if self._applying:
+            return
+        self._applying = True
+        try:
+            while self._pending:
+                self._carry_out(self._pending.pop(0))
+        finally:
+            self._applying = False
+
+    def _carry_out(self, a: Any) -> None:
         sys_id, comp = self.config.autopilot.system_id, self.config.autopilot.component_id
         flavour = self.flavour or "px4"
-        for a in actions:
-            if isinstance(a, StateChange):
-                level = logging.WARNING if a.severity <= 4 else logging.INFO
-                log.log(level, "state %s -> %s (%s); setpoints: %s", a.old, a.new, a.reason, a.stream)
-                self._send(mm.statustext(a.text, a.severity))
-                self._record_state(a.new)
-                self.notifier.status(f"{a.new}: {a.reason}")
-            elif isinstance(a, EngageCommand):
-                log.info("auto_engage: requesting %s", "OFFBOARD" if flavour == "px4" else "GUIDED")
-                self.commands_sent["engage"] += 1
-                self._send(mm.offboard_mode_command(flavour, sys_id, comp))  # type: ignore[arg-type]
-            elif isinstance(a, ArmCommand):
-                log.info("auto_engage: arming")
-                self.commands_sent["arm"] += 1
-                self._send(mm.arm_command(sys_id, comp))
-            elif isinstance(a, TakeoffCommand):
-                log.info("auto_engage: takeoff to %.1f m", a.altitude)
-                self.commands_sent["takeoff"] += 1
-                self._send(mm.takeoff_command(flavour, sys_id, comp, altitude_m=a.altitude))  # type: ignore[arg-type]
+        if isinstance(a, StateChange):
+            level = logging.WARNING if a.severity <= 4 else logging.INFO
+            log.log(level, "state %s -> %s (%s); setpoints: %s", a.old, a.new, a.reason, a.stream)
+            self._send(mm.statustext(a.text, a.severity))
+            self._record_state(a.new)
+            self.notifier.status(f"{a.new}: {a.reason}")
+        elif isinstance(a, EngageCommand):
+            log.info("auto_engage: requesting %s", "OFFBOARD" if flavour == "px4" else "GUIDED")
+            self.commands_sent["engage"] += 1
+            self._send(mm.offboard_mode_command(flavour, sys_id, comp))  # type: ignore[arg-type]
+        elif isinstance(a, ArmCommand):
+            log.info("auto_engage: arming")
+            self.commands_sent["arm"] += 1
+            self._send(mm.arm_command(sys_id, comp))
+        elif isinstance(a, TakeoffCommand):
+            log.info("auto_engage: takeoff to %.1f m", a.altitude)
+            self.commands_sent["takeoff"] += 1
+            self._send(mm.takeoff_command(flavour, sys_id, comp, altitude_m=a.altitude))  # type: ignore[arg-type]
 
 
 def _with_baud(url: str, baud: int) -> str:

@@ -5,6 +5,10 @@ from a loop timer (asyncio call_at, no polling) between guidance steps. A new co
 at once and restarts the period, so no guidance decision is skipped and the rate never drops
 below the configured one. Altitude is held through vd (the mask ignores z) with a P controller.
 `set_stream(Stream.NONE)` cancels the timer: nothing more leaves after the supervisor's word.
+Before every send the streamer also asks `may_send(clock())` (the supervisor's `may_stream`:
+link up, position and range data no older than safety.max_data_age, in the service clock); on a
+no it sends nothing and calls `on_refused(now)`, so data going stale stops the stream at the first
+send due after it, even when a starved loop runs that send before the supervisor's tick.
 
 `make_setpoint` is the pure part; `SetpointStreamer` is the timer around it.
 """
@@ -80,8 +84,16 @@ class SetpointStreamer:
         *,
         time_scale: float = 1.0,
         loop: asyncio.AbstractEventLoop | None = None,
+        clock: Callable[[], float] | None = None,
+        may_send: Callable[[float], bool] | None = None,
+        on_refused: Callable[[float], None] | None = None,
     ) -> None:
+        if may_send is not None and clock is None:
+            raise ValueError("may_send needs the clock it is asked in")
         self._send = send
+        # (service clock, may a setpoint leave at this time) or None: no gate
+        self._gate = (clock, may_send) if clock is not None and may_send is not None else None
+        self._on_refused = on_refused  # (service time) -> tell the supervisor; it stops the stream
         self.period = 1.0 / (rate_hz * time_scale)  # s of wall clock
         self.altitude = altitude
         self._loop = loop
@@ -96,6 +108,7 @@ class SetpointStreamer:
         self.sent = 0
         self.send_failed = 0
         self.nonfinite = 0  # commands that were not finite: a hold was sent instead
+        self.refused = 0  # sends may_send refused (stale data / link lost): nothing left
         self.last: Setpoint | None = None
 
     # --- inputs -------------------------------------------------------------------------------
@@ -140,6 +153,8 @@ class SetpointStreamer:
     def _send_now(self) -> None:
         self._cancel()
         self._emit()
+        if self.stream == Stream.NONE or self._handle is not None:
+            return  # a refusal stopped the stream (or restarted it) from inside _emit
         loop = self._loop or asyncio.get_running_loop()
         self._next_due = loop.time() + self.period
         self._handle = loop.call_at(self._next_due, self._tick)
@@ -149,6 +164,8 @@ class SetpointStreamer:
         if self.stream == Stream.NONE:
             return
         self._emit()
+        if self.stream == Stream.NONE or self._handle is not None:
+            return
         loop = self._loop or asyncio.get_running_loop()
         now = loop.time()
         self._next_due += self.period
@@ -158,6 +175,14 @@ class SetpointStreamer:
 
     def _emit(self) -> None:
         try:
+            if self._gate is not None:
+                clock, may_send = self._gate
+                now = clock()
+                if not may_send(now):  # data too old (or link lost): this one never leaves
+                    self.refused += 1
+                    if self._on_refused is not None:
+                        self._on_refused(now)
+                    return
             sp = make_setpoint(self.stream, self._velocity, self._yaw, self._hold_yaw, self._own_down,
                                self.altitude)
             if sp is None:
@@ -173,7 +198,7 @@ class SetpointStreamer:
                 self.last = sp
             else:
                 self.send_failed += 1
-        except Exception:  # the timer must survive anything a send does
+        except Exception:  # the timer must survive anything a send does (a failing gate sends nothing)
             self.send_failed += 1
             log.exception("setpoint send failed")
 

@@ -204,7 +204,12 @@ class Supervisor:
         return self._update(now)
 
     def tick(self, now: float) -> list[Action]:
-        """Periodic: timeouts (link, data age) are noticed here."""
+        """Periodic: timeouts (link, data age) are noticed here, or at a refused send, if sooner."""
+        return self._update(now)
+
+    def send_refused(self, now: float) -> list[Action]:
+        """The streamer did not send at `now` because `may_stream(now)` said no: the stop happens at
+        this event (failsafe while commanding), not at the next tick."""
         return self._update(now)
 
     def shutdown(self, now: float, reason: str = "shutdown") -> list[Action]:
@@ -221,6 +226,13 @@ class Supervisor:
     @property
     def latched(self) -> str | None:
         return self._latch
+
+    def may_stream(self, now: float) -> bool:
+        """May a setpoint leave at `now`? The link is up and position and range data are no older
+        than safety.max_data_age. Pure and cheap: the streamer asks it right before every send.
+        It is the timing part of `_decide` (the same `_link_up` and `_stale_reason`), so a no
+        here means `_decide(now)` streams nothing; `send_refused(now)` applies it."""
+        return self._link_up(now) and self._stale_reason(now) is None
 
     def _link_up(self, now: float) -> bool:
         return self._hb_time is not None and now - self._hb_time <= self.safety.link_timeout
