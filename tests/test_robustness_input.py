@@ -370,6 +370,11 @@ def test_streamer_never_sends_non_finite_when_the_service_is_fed_nan() -> None:
         svc = _service_for_fuzz()
         sent: list[Any] = []
         svc._send = lambda msg: sent.append(msg) or True  # type: ignore[method-assign]
+        # fresh data, or the send path refuses to stream at all (safety.max_data_age)
+        now = svc.now()
+        svc.supervisor.heartbeat(now, flavour="px4", mode_ours=True, armed=True)
+        svc.supervisor.position(now, 0.0, 0.0, 15.0)
+        svc.supervisor.range_received(now)
         svc.streamer.set_stream(Stream.GUIDANCE)
         svc.streamer.set_command((math.nan, 1.0), math.inf)
         svc.streamer.stop()
