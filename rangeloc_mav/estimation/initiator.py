@@ -141,6 +141,9 @@ class RingBank:
         self.time_s = float(time_s)
         self.path = PathSpread(observer)
         self.path.add(observer)
+        self.origin = (float(observer[0]), float(observer[1]))
+        self.t0 = float(time_s)
+        self._moved = False  # latched by left_hover
         self._prune = math.log(init.ring_prune_weight)
         self._collapse = init.ring_collapse_weight
         self._min_dev = init.ring_min_path_deviation
@@ -149,6 +152,32 @@ class RingBank:
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
+
+    # the observer is hovering while it stays within this of where the bank started (m) ...
+    HOVER_RADIUS_M = 1.0
+    # ... and a bank that has run on a hover this long (s) is started again when the observer moves
+    HOVER_RESTART_S = 1.0
+
+    def left_hover(self, observer: tuple[float, float]) -> bool:
+        """True once, on the first range from HOVER_RADIUS_M or more away from the point the bank
+        started from, if the bank has run HOVER_RESTART_S or longer before it: the tracker then
+        starts the bank again on this range.
+
+        Ranges from one point constrain the range and its rate, never the bearing: every rotation
+        of the target's track about the observer fits them. Each hypothesis' EKF, linearised at its
+        own moving estimate, still gains tangential information it does not have: a 7 s hover
+        before the pilot engaged left every hypothesis of the live ArduPilot flight with a velocity
+        sigma of 0.7 m/s and errors of 5-10 m/s (NEES in the thousands); the bank collapsed onto
+        one of them 1 s after the observer set off, and the track was lost 2 s later. A bank whose
+        observer moves at once (every offline scenario: 6-20 m/s, or 8 m/s reached with a 0.4 s
+        time constant) leaves the radius well within HOVER_RESTART_S and is never restarted."""
+        if self._moved:
+            return False
+        dn, de = observer[0] - self.origin[0], observer[1] - self.origin[1]
+        if dn * dn + de * de < self.HOVER_RADIUS_M**2:
+            return False
+        self._moved = True
+        return self.time_s - self.t0 >= self.HOVER_RESTART_S
 
     @property
     def weights(self) -> np.ndarray:

@@ -20,6 +20,11 @@ A restart uses `init.reinit_mode` (default `ring`, around the current range); `p
 configured prior. The very first start uses `init.mode`. Wherever `prior` is asked for but
 `init.position` is None, the tracker falls back to `ring`: there is nothing else to start from.
 
+A ring bank that ran for RingBank.HOVER_RESTART_S or longer on a hovering observer (within
+RingBank.HOVER_RADIUS_M of where it started) starts again on the first range after the observer
+leaves: ranges from one point say nothing about the bearing, yet the hypotheses gain spurious
+information from them (RingBank.left_hover). Not counted as a re-initialisation (still the start).
+
 Readings that are not measurements (check_range: NaN/inf time or range, range <= 0, outside
 [min_range, max_range], bad sigma; or a non-finite observer position) are rejected before any
 filter sees them and do not count toward the consecutive-rejection rule: a sensor sending
@@ -192,6 +197,13 @@ class TargetTracker:
         if m.time_s - t > cfg.max_predict_gap:
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "gap longer than max_predict_gap")
 
+        if self._bank is not None and self._bank.left_hover(obs):
+            # the bank ran on ranges from a hovering observer, which say nothing about the bearing
+            # but gave its hypotheses spurious information (RingBank.left_hover): start it again
+            log.debug("ring bank started again at t=%.3f: the observer left its hover", m.time_s)
+            self._bank = RingBank(cfg, m.range_m, sigma, m.time_s, obs)
+            self.accepted += 1
+            return TrackerUpdate(True, None, self._estimate(None), False)
         if self._bank is not None:
             ok, nis = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
             health = self._bank.health(cfg.max_position_sigma) if ok else None
