@@ -47,16 +47,24 @@ def _fly(hover_s: float, until: float) -> TargetTracker:
     return tr
 
 
-def test_bank_starts_again_when_the_observer_leaves_a_hover() -> None:
-    tr = _fly(hover_s=3.0, until=3.2)
-    assert tr.bank is not None
-    # the first range 1 m or more from the hover point is at 3.1 s (1.0 m): the bank starts there
-    assert math.isclose(tr.bank.t0, 3.1, abs_tol=1e-9)
-    assert tr.reinitialisations == 0  # still the start, not a restart
+def test_bank_is_reopened_when_the_observer_leaves_a_hover() -> None:
+    hover = _fly(hover_s=3.0, until=3.0)
+    assert hover.bank is not None
+    tr = _fly(hover_s=3.0, until=3.1)  # 3.1 s: the first range 1 m from the hover point
+    assert tr.bank is not None and tr.bank.t0 == 0.0 and tr.reinitialisations == 0  # same bank
+    v_hover = hover.bank.P[:, 2, 2] + hover.bank.P[:, 3, 3]
+    v_open = tr.bank.P[:, 2, 2] + tr.bank.P[:, 3, 3]  # += 2 ring_velocity_sigma^2, then this range
+    assert v_open.min() > v_hover.max() + EstimatorConfig().init.ring_velocity_sigma**2
 
 
-def test_bank_of_a_moving_observer_is_not_started_again() -> None:
-    tr = _fly(hover_s=0.0, until=1.0)
-    assert tr.bank is not None and tr.bank.t0 == 0.0
-    short = _fly(hover_s=RingBank.HOVER_RESTART_S - 0.3, until=1.5)  # hovered < HOVER_RESTART_S
-    assert short.bank is not None and short.bank.t0 == 0.0
+def test_bank_of_a_moving_observer_is_not_reopened() -> None:
+    cfg = EstimatorConfig()
+    for hover_s in (0.0, RingBank.HOVER_RESTART_S - 0.3):  # moving at once; hovered < HOVER_RESTART_S
+        bank = RingBank(cfg, 40.0, 1.0, 0.0, (0.0, 0.0))
+        asked = []
+        for k in range(1, 21):
+            t = 0.1 * k
+            obs = (10.0 * max(t - hover_s, 0.0), 0.0)
+            bank.time_s = t
+            asked.append(bank.left_hover(obs))
+        assert not any(asked)

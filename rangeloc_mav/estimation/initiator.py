@@ -143,6 +143,9 @@ class RingBank:
         self.path.add(observer)
         self.origin = (float(observer[0]), float(observer[1]))
         self.t0 = float(time_s)
+        self._n0 = n
+        self._spacing_sigma = init.ring_spacing_sigma
+        self._velocity_sigma = sigma_v
         self._moved = False  # latched by left_hover
         self._prune = math.log(init.ring_prune_weight)
         self._collapse = init.ring_collapse_weight
@@ -158,10 +161,24 @@ class RingBank:
     # ... and a bank that has run on a hover this long (s) is started again when the observer moves
     HOVER_RESTART_S = 1.0
 
+    def reopen(self, observer: tuple[float, float]) -> None:
+        """Give every hypothesis back the tangential position and the velocity uncertainty of a
+        fresh ring (about the current observer; states, weights and the radial information kept):
+            P_pos += sigma_t^2 t t^T,  P_vel += ring_velocity_sigma^2 I
+        sigma_t = ring_spacing_sigma x arc spacing at the hypothesis' range, t the tangent."""
+        dn, de = self.x[:, 0] - observer[0], self.x[:, 1] - observer[1]
+        r = np.maximum(np.hypot(dn, de), 1e-9)
+        sigma_t = self._spacing_sigma * 2.0 * math.pi * r / self._n0
+        t = np.stack([-de / r, dn / r], axis=1)
+        self.P[:, :2, :2] += sigma_t[:, None, None] ** 2 * np.einsum("ij,ik->ijk", t, t)
+        self.P[:, 2, 2] += self._velocity_sigma**2
+        self.P[:, 3, 3] += self._velocity_sigma**2
+        self._health = None
+
     def left_hover(self, observer: tuple[float, float]) -> bool:
         """True once, on the first range from HOVER_RADIUS_M or more away from the point the bank
         started from, if the bank has run HOVER_RESTART_S or longer before it: the tracker then
-        starts the bank again on this range.
+        reopens the bank (reopen) and processes this range.
 
         Ranges from one point constrain the range and its rate, never the bearing: every rotation
         of the target's track about the observer fits them. Each hypothesis' EKF, linearised at its
@@ -170,7 +187,9 @@ class RingBank:
         sigma of 0.7 m/s and errors of 5-10 m/s (NEES in the thousands); the bank collapsed onto
         one of them 1 s after the observer set off, and the track was lost 2 s later. A bank whose
         observer moves at once (every offline scenario: 6-20 m/s, or 8 m/s reached with a 0.4 s
-        time constant) leaves the radius well within HOVER_RESTART_S and is never restarted."""
+        time constant) leaves the radius well within HOVER_RESTART_S and is never reopened.
+        (Starting the bank again instead threw the hover's radial information away: the PX4
+        pymavlink flights, a 10 s hover, then failed 2 in 12 after a close pass.)"""
         if self._moved:
             return False
         dn, de = observer[0] - self.origin[0], observer[1] - self.origin[1]

@@ -21,9 +21,10 @@ configured prior. The very first start uses `init.mode`. Wherever `prior` is ask
 `init.position` is None, the tracker falls back to `ring`: there is nothing else to start from.
 
 A ring bank that ran for RingBank.HOVER_RESTART_S or longer on a hovering observer (within
-RingBank.HOVER_RADIUS_M of where it started) starts again on the first range after the observer
-leaves: ranges from one point say nothing about the bearing, yet the hypotheses gain spurious
-information from them (RingBank.left_hover). Not counted as a re-initialisation (still the start).
+RingBank.HOVER_RADIUS_M of where it started) has its hypotheses' tangential and velocity
+covariance reopened on the first range after the observer leaves: ranges from one point say
+nothing about the bearing, yet the hypotheses gain spurious information from them
+(RingBank.left_hover, RingBank.reopen). Not a re-initialisation (states and weights are kept).
 
 Readings that are not measurements (check_range: NaN/inf time or range, range <= 0, outside
 [min_range, max_range], bad sigma; or a non-finite observer position) are rejected before any
@@ -198,12 +199,11 @@ class TargetTracker:
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "gap longer than max_predict_gap")
 
         if self._bank is not None and self._bank.left_hover(obs):
-            # the bank ran on ranges from a hovering observer, which say nothing about the bearing
-            # but gave its hypotheses spurious information (RingBank.left_hover): start it again
-            log.debug("ring bank started again at t=%.3f: the observer left its hover", m.time_s)
-            self._bank = RingBank(cfg, m.range_m, sigma, m.time_s, obs)
-            self.accepted += 1
-            return TrackerUpdate(True, None, self._estimate(None), False)
+            # the bank ran on ranges from a hovering observer, which fix the range and its rate but
+            # not the bearing, and gave its hypotheses spurious information: reopen their
+            # tangential and velocity covariance (RingBank.reopen), then process this range
+            log.debug("ring bank reopened at t=%.3f: the observer left its hover", m.time_s)
+            self._bank.reopen(obs)
         if self._bank is not None:
             ok, nis = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
             health = self._bank.health(cfg.max_position_sigma) if ok else None
