@@ -105,7 +105,9 @@ def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) ->
         assert counts.get(t, 0) > 0, t
     sent = sent_with_vehicle_time(r["tlog"])
     setpoints = [m for _, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-    assert len(setpoints) >= s["setpoints_sent"]  # ours, plus MAVSDK's 20 Hz re-sends
+    # ours, plus MAVSDK's 20 Hz re-sends; the last call or two before SIGTERM may be handed to
+    # MAVSDK but never reach the wire (it is destroyed on shutdown), hence the slack of 2
+    assert len(setpoints) >= s["setpoints_sent"] - 2
     assert {(m.type_mask, m.coordinate_frame) for m in setpoints} == {(mm.VELOCITY_YAW_TYPE_MASK, 1)}
     assert {(m.get_srcSystem(), m.get_srcComponent()) for _, m in sent} == {(1, 191)}
     # yaw: degrees into MAVSDK, radians on the wire, equal to what the law commanded
