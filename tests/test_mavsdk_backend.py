@@ -154,3 +154,29 @@ def test_pilot_mode_change_stops_setpoints_and_no_reengage(autopilot: str, mode:
     assert r["state"] == "standby"
     assert any("pilot" in m.text for _, m in sent if m.get_type() == "STATUSTEXT")
     assert summary(r)["links"]["autopilot"]["setpoints_gated"] > 0  # MAVSDK did try to go on
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_link_drop_is_survived_and_reported(tmp_path: Path) -> None:
+    """Issue 6's link-drop check over MAVSDK: failsafe on the drop, the link comes back, and (with
+    resume_after_failsafe false) no setpoint leaves after the stop, MAVSDK's own re-sends included.
+    Waits are on vehicle time, as in tests/test_service_e2e.py."""
+    drop_t, drop_s = 25.0, 4.0
+    data = yaml.safe_load(PAPER.read_text())
+    data["faults"] = [{"time": drop_t, "kind": "link_drop", "duration": drop_s}]
+    scenario = tmp_path / "scenario.yaml"
+    scenario.write_text(yaml.safe_dump(data))
+    r = fly(tmp_path, "px4", scenario=scenario, duration=drop_t + drop_s + 6.0)
+    sent = sent_with_vehicle_time(r["tlog"])
+    tracking = [vt for vt, m in sent if m.get_type() == "STATUSTEXT" and "tracking" in m.text]
+    assert tracking and tracking[0] < drop_t, r["states"]  # precondition: engaged before the drop
+    states = r["states"]
+    assert "failsafe" in states and states.index("failsafe") > states.index("tracking")
+    assert any("failsafe" in m.text for _, m in sent if m.get_type() == "STATUSTEXT")
+    heard = [rec.msg.time_boot_ms / 1000 for rec in read_tlog(r["tlog"])
+             if rec.link_number == LINK_AUTOPILOT and rec.msg.get_type() == "LOCAL_POSITION_NED"]
+    assert max(heard) > drop_t + drop_s + 3  # the link came back and the service heard it
+    setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert max(setpoints) <= drop_t + 1.5  # resuming is a decision: nothing after the stop
+    assert summary(r)["handler_errors"] == 0
