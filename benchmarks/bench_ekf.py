@@ -10,7 +10,7 @@ Prints three figures on the same ranges (observer on a 40 m circle around the ta
   and the same for the first 5 s (the batch Gauss-Newton start runs on every range there);
 - TargetTracker.process with a `ring` start while the ring bank runs (24 hypotheses from the first
   range, pruned as the weights separate, until the bank collapses to one EKF).
-Run: /work/venv/bin/python benchmarks/bench_ekf.py
+Run: python benchmarks/bench_ekf.py
 """
 
 from __future__ import annotations
