@@ -106,8 +106,10 @@ class MavsdkLink(MavlinkLink):
         *,
         streaming: Callable[[], bool] | None = None,
         setpoint_timeout_s: float = 0.5,
+        **link_options: Any,
     ) -> None:
-        super().__init__(url, codec, self._tap, tlog, link_number, expect_system, name)
+        # link_options: MavlinkLink's own (relock_after_s, inbox bounds), passed through unchanged
+        super().__init__(url, codec, self._tap, tlog, link_number, expect_system, name, **link_options)
         self._service_on_message = on_message
         self._stats: MavsdkLinkStats = MavsdkLinkStats(bad=codec.stats.bad)
         self.streaming = streaming

@@ -217,12 +217,13 @@ class Service:
 
     def _link_backend(self) -> tuple[Any, dict[str, Any]]:
         """The autopilot link class for config.backend and its extra arguments."""
+        # A rebooted autopilot may come back from another UDP port (the stub, ArduPilot SITL,
+        # mavlink-router): once the locked peer has been silent for link_timeout (the link is lost
+        # by then anyway), a new autopilot heartbeat may take the link; a stray sender never can
+        # while the autopilot talks. A property of the link, so both backends get it.
+        relock = {"relock_after_s": self.config.safety.link_timeout / self.config.time_scale}
         if self.config.backend != "mavsdk":
-            # A rebooted autopilot may come back from another UDP port (the stub, ArduPilot SITL,
-            # mavlink-router): once the locked peer has been silent for link_timeout (the link is lost
-            # by then anyway), a new autopilot heartbeat may take the link; a stray sender never can
-            # while the autopilot talks.
-            return MavlinkLink, {"relock_after_s": self.config.safety.link_timeout / self.config.time_scale}
+            return MavlinkLink, relock
         try:  # lazy: only this backend needs the mavsdk package
             from rangeloc_mav.mavlink.mavsdk_link import MavsdkLink
         except ImportError as exc:
@@ -230,7 +231,7 @@ class Service:
         # MAVSDK re-sends the last setpoint by itself: it must know when the supervisor says stop,
         # and a silent streamer (10 periods, at least 1 s) stops it too.
         return MavsdkLink, {"streaming": lambda: self.streamer.stream != Stream.NONE,
-                            "setpoint_timeout_s": max(10 * self.streamer.period, 1.0)}
+                            "setpoint_timeout_s": max(10 * self.streamer.period, 1.0), **relock}
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop commanding now (never disarm: the vehicle keeps its own hold/failsafe), then exit."""
