@@ -49,8 +49,9 @@ from typing import Any
 import yaml
 from rangeloc_sim.testing import free_udp_port, stop_process
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-PAPER_SCENARIO = REPO_ROOT / "config" / "scenarios" / "paper.yaml"
+from rangeloc_mav.resources import config_file
+
+PAPER_SCENARIO = config_file("scenarios", "paper.yaml")
 
 # key -> (comparison, limit); goals from issue 10, "on this machine".
 GOALS: dict[str, tuple[str, float]] = {

@@ -33,9 +33,10 @@ import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from rangeloc_sim.testing import free_udp_port, stop_process
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_SCENARIO = REPO / "config" / "scenarios" / "paper.yaml"
-DEFAULT_CONFIG = REPO / "config" / "rangeloc-mav.yaml"
+from rangeloc_mav.resources import config_file
+
+DEFAULT_SCENARIO = config_file("scenarios", "paper.yaml")
+DEFAULT_CONFIG = config_file("rangeloc-mav.yaml")
 GCS_SYSTEM, GCS_COMPONENT = 255, 190
 STOP_TIMEOUT_S = 3.0  # SIGTERM -> exit before SIGKILL (the service's goal is 2 s)
 

@@ -31,6 +31,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from rangeloc_mav.resources import config_file
+
 SERVICE_NAME = "rangeloc-mav.service"
 SERVICE_USER = "rangeloc"
 SERIAL_GROUP = "dialout"
@@ -57,8 +59,8 @@ class InstallError(RuntimeError):
 
 
 def default_unit_source() -> Path:
-    """config/rangeloc-mav.service of the source tree this package was installed from."""
-    return Path(__file__).resolve().parents[2] / "config" / SERVICE_NAME
+    """The package's unit template: config/rangeloc-mav.service, shipped in the wheel as package data."""
+    return config_file(SERVICE_NAME)
 
 
 def find_executable() -> Path:
