@@ -1,4 +1,4 @@
-"""TlogWriter/read_tlog: read by mavutil and mavlogdump.py; flush, rotation, caps, full disk."""
+"""TlogWriter/read_tlog: read by mavutil and mavlogdump.py; flush, fsync, rotation, caps, full disk."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
@@ -20,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.mavlink import messages as m
+from rangeloc_mav.mavlink import tlog as tlog_module
 from rangeloc_mav.mavlink.codec import MavCodec
 from rangeloc_mav.mavlink.tlog import (
     LINK_AUTOPILOT,
@@ -125,6 +128,221 @@ def test_flush_without_a_loop_happens_at_the_next_write(tmp_path: Path) -> None:
     w.write(frame, 0)
     assert w.path.stat().st_size == 2 * (8 + len(frame))
     w.close()
+
+
+class FsyncSpy:
+    """Counts os.fsync calls, with the file (inode) and thread of each, and calls the real os.fsync.
+
+    A power cut cannot be simulated here, so these tests show that the fsync is made, on the right
+    file, at the right time and off the event loop; that the kernel then keeps the data is its job.
+    """
+
+    def __init__(self) -> None:
+        self.real = os.fsync
+        self.inodes: list[int] = []
+        self.threads: list[int] = []
+
+    def __call__(self, fd: int) -> None:
+        self.inodes.append(os.fstat(fd).st_ino)
+        self.threads.append(threading.get_ident())
+        self.real(fd)
+
+
+async def wait_until(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
+    """Poll on the loop, bounded: a busy machine may be slow, never stuck."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        await asyncio.sleep(0.01)
+    return True
+
+
+def open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc/self/fd")
+def test_timed_flush_is_followed_by_an_fsync_in_a_worker_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spy = FsyncSpy()
+    monkeypatch.setattr(tlog_module.os, "fsync", spy)  # tlog.py calls os.fsync
+    frame = MavCodec(1, 1).encode(m.statustext("one"))
+
+    async def main() -> None:
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.05)
+        inode, fds = w.path.stat().st_ino, open_fds()
+        w.write(frame, 0)
+        assert spy.inodes == []  # nothing before the flush interval
+        assert await wait_until(lambda: len(spy.inodes) >= 1)
+        assert spy.inodes[0] == inode  # this tlog's file
+        assert spy.threads[0] != threading.get_ident()  # not on the event loop's thread
+        assert w.path.stat().st_size == 8 + len(frame)  # flushed before the fsync
+        assert await wait_until(lambda: open_fds() == fds)  # the worker closed its dup'ed fd
+        w.close()
+
+    asyncio.run(main())
+
+
+def test_close_and_rotate_flush_and_fsync_synchronously(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spy = FsyncSpy()
+    monkeypatch.setattr(tlog_module.os, "fsync", spy)
+    frame = MavCodec(1, 1).encode(m.statustext("one"))
+
+    async def main() -> None:
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, clock=Clock(), flush_interval=60.0)  # no timed flush
+        first = w.path
+        w.write(frame, 0)
+        assert spy.inodes == []
+        w.rotate()  # SIGHUP
+        # done when rotate() returns, in the caller's thread, with the buffer on disk
+        assert spy.inodes == [first.stat().st_ino] and spy.threads == [threading.get_ident()]
+        assert first.stat().st_size == 8 + len(frame)
+        w.write(frame, 0)
+        w.close()
+        assert spy.inodes == [first.stat().st_ino, w.path.stat().st_ino]
+        assert w.path.stat().st_size == 8 + len(frame) and w.error is None
+
+    asyncio.run(main())
+
+
+def test_timed_fsync_after_the_executor_shut_down_runs_on_the_loop_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """asyncio.run shuts the default executor down while the loop still runs due timers."""
+    spy = FsyncSpy()
+    monkeypatch.setattr(tlog_module.os, "fsync", spy)
+    loop_errors: list[dict] = []
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(lambda _loop, ctx: loop_errors.append(ctx))
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.05)
+        w.write(MavCodec(1, 1).encode(m.statustext("one")), 0)
+        await loop.shutdown_default_executor()
+        assert await wait_until(lambda: len(spy.inodes) >= 1)
+        assert spy.threads == [threading.get_ident()] and not w.stopped
+        w.close()
+
+    asyncio.run(main())
+    assert loop_errors == []
+
+
+def test_fsync_error_stops_writing_like_a_failed_flush(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def failing_fsync(fd: int) -> None:
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(tlog_module.os, "fsync", failing_fsync)
+    frame = MavCodec(1, 1).encode(m.statustext("one"))
+    loop_errors: list[dict] = []
+
+    async def main() -> TlogWriter:
+        asyncio.get_running_loop().set_exception_handler(lambda _loop, ctx: loop_errors.append(ctx))
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.05)
+        assert w.write(frame, 0)
+        assert await wait_until(lambda: w.stopped)
+        assert not w.write(frame, 0) and w.dropped == 1
+        w.close()
+        return w
+
+    with caplog.at_level(logging.ERROR, logger="rangeloc_mav.tlog"):
+        w = asyncio.run(main())
+        # without a loop the fsync runs at the write after the interval, and fails the same way
+        w2 = TlogWriter(tmp_path / "sync", 1 << 20, 1 << 22, 0, flush_interval=0.05)
+        assert w2.write(frame, 0)
+        time.sleep(0.06)
+        w2.write(frame, 0)
+        assert w2.stopped and not w2.write(frame, 0)
+        w2.close()
+    assert "fsync failed" in (w.error or "") and "Input/output error" in w.error
+    assert "fsync failed" in (w2.error or "")
+    assert loop_errors == []  # nothing escaped into the event loop
+    assert len([r for r in caplog.records if r.levelno >= logging.ERROR]) == 2  # one per writer
+
+
+def test_fsync_error_at_close_is_reported_not_raised(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def failing_fsync(fd: int) -> None:
+        raise OSError(errno.EIO, "Input/output error")
+
+    w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=60.0)
+    w.write(MavCodec(1, 1).encode(m.statustext("one")), 0)
+    monkeypatch.setattr(tlog_module.os, "fsync", failing_fsync)
+    w.close()
+    assert w.stopped and "fsync at close failed" in (w.error or "")
+    assert w.path.stat().st_size > 0  # the flush before it still reached the file
+
+
+def test_slow_fsync_does_not_block_the_event_loop(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An SD card's fsync can take tens of ms: guidance on the loop must keep running meanwhile."""
+    started, released = threading.Event(), threading.Event()
+    outcome: list[bool] = []
+
+    def slow_fsync(fd: int) -> None:
+        # Blocks like a slow card until a loop task releases it. If the fsync ran on the loop's
+        # thread, that task could not run and this would give up after 5 s: no timing bound to flake.
+        started.set()
+        outcome.append(released.wait(5.0))
+
+    monkeypatch.setattr(tlog_module.os, "fsync", slow_fsync)
+
+    ran_during_fsync: list[bool] = []
+
+    async def loop_task() -> None:  # stands for guidance: scheduled while the fsync runs
+        ran_during_fsync.append(started.is_set() and outcome == [])
+        released.set()
+
+    async def main() -> None:
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.05)
+        w.write(MavCodec(1, 1).encode(m.statustext("one")), 0)
+        assert await wait_until(started.is_set)
+        await asyncio.get_running_loop().create_task(loop_task())
+        assert await wait_until(lambda: outcome != [])
+        w.close()  # its own fsync (synchronous) comes after: outcome[1]
+
+    asyncio.run(main())
+    assert ran_during_fsync == [True]
+    assert outcome[0] is True  # released by the loop task, not by the 5 s give-up
+
+
+def test_one_fsync_in_flight_and_a_flush_during_it_is_fsynced_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    released = threading.Event()
+    lock = threading.Lock()
+    state = {"calls": 0, "running": 0, "max_running": 0}
+
+    def slow_fsync(fd: int) -> None:
+        with lock:
+            state["calls"] += 1
+            state["running"] += 1
+            state["max_running"] = max(state["max_running"], state["running"])
+        released.wait(5.0)
+        with lock:
+            state["running"] -= 1
+
+    monkeypatch.setattr(tlog_module.os, "fsync", slow_fsync)
+    frame = MavCodec(1, 1).encode(m.statustext("one"))
+
+    async def main() -> None:
+        w = TlogWriter(tmp_path, 1 << 20, 1 << 22, 0, flush_interval=0.05)
+        w.write(frame, 0)
+        assert await wait_until(lambda: state["calls"] == 1)
+        w.write(frame, 0)  # its timed flush comes while the first fsync still runs
+        assert await wait_until(lambda: w.path.stat().st_size == 2 * (8 + len(frame)))
+        await asyncio.sleep(0.2)  # a few more intervals: still no second fsync in flight
+        assert state["calls"] == 1
+        released.set()
+        assert await wait_until(lambda: state["calls"] == 2)  # the catch-up for the second flush
+        assert await wait_until(lambda: state["running"] == 0)
+        w.close()
+
+    asyncio.run(main())
+    assert state["max_running"] == 1
 
 
 def test_killed_writer_process_leaves_a_readable_tlog(tmp_path: Path) -> None:

@@ -13,6 +13,10 @@ MAVLink frame. As in MAVProxy the low 2 bits of the timestamp carry the link num
 Writing never raises: on a full disk (free space below min_free_bytes, or any OSError such
 as ENOSPC) writing stops with one error log line and later records are counted in
 `dropped`; `rotate()` (SIGHUP) tries again.
+
+Durability: each timed flush is followed by an os.fsync in the event loop's default executor
+(fsync on an SD card can take tens of ms), so a power cut loses about the last flush interval,
+not what sat in the page cache. close() and rotate() flush and fsync synchronously.
 """
 
 from __future__ import annotations
@@ -45,6 +49,14 @@ _TS = struct.Struct(">Q")
 _FREE_CHECK_BYTES = 256 * 1024  # re-check free space after this much written
 
 
+def _fsync_and_close(fd: int) -> None:
+    """Executor worker: fsync a dup of a tlog's fd and close it, whatever the writer did meanwhile."""
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def tlog_name(t: float) -> str:
     return datetime.fromtimestamp(t, UTC).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
 
@@ -52,10 +64,11 @@ def tlog_name(t: float) -> str:
 class TlogWriter:
     """One file per run (and per rotation), named by its UTC start time, e.g. 2026-12-14T01-23-45Z.tlog.
 
-    Files are flushed at most flush_interval s after a write: by a call_later timer when an
-    asyncio loop runs, else at the next write. A file is rotated when it would exceed
-    max_file_bytes; the oldest tlogs in the directory (only files named like ours) are
-    deleted so that the directory stays within max_total_bytes.
+    Files are flushed and fsynced at most flush_interval s after a write: by a call_later timer
+    when an asyncio loop runs (the fsync then runs in the loop's default executor, one at a
+    time), else at the next write (fsync in the caller's thread). A file is rotated when it
+    would exceed max_file_bytes; the oldest tlogs in the directory (only files named like ours)
+    are deleted so that the directory stays within max_total_bytes.
     """
 
     def __init__(
@@ -85,6 +98,8 @@ class TlogWriter:
         self._last_flush = 0.0
         self._since_free_check = 0
         self._timer: asyncio.TimerHandle | None = None
+        self._sync_pending = False  # an fsync runs in the executor
+        self._sync_again = False  # a flush came while it ran: fsync once more when it ends
         self._closed = False
         self._open_new()
 
@@ -128,6 +143,7 @@ class TlogWriter:
         return self.write(bytes(msg.get_msgbuf()), link_number, time_us)
 
     def flush(self) -> None:
+        """Hand Python's buffer to the OS (no fsync: the timer and close()/rotate() add that)."""
         self._cancel_timer()
         if self._file is None:
             return
@@ -146,12 +162,59 @@ class TlogWriter:
         except RuntimeError:  # no loop: flush at a write when the interval has passed
             if time.monotonic() - self._last_flush >= self.flush_interval:
                 self.flush()
+                self._sync()
             return
         self._timer = loop.call_later(self.flush_interval, self._on_timer)
 
     def _on_timer(self) -> None:
         self._timer = None
         self.flush()
+        self._sync_in_executor()
+
+    def _sync(self) -> None:
+        """fsync in the caller's thread (no event loop to hand it to); a failure stops writing."""
+        if self._file is None:
+            return
+        try:
+            os.fsync(self._file.fileno())
+        except (OSError, ValueError) as exc:
+            self._stop(f"fsync failed: {exc}")
+
+    def _sync_in_executor(self) -> None:
+        """fsync off the event loop, at most one in flight (a slow card must not stall guidance)."""
+        if self._file is None:
+            return
+        if self._sync_pending:
+            self._sync_again = True  # the running fsync may predate this flush
+            return
+        f = self._file
+        try:
+            fd = os.dup(f.fileno())  # the worker's own fd: a rotate/close meanwhile cannot close it
+        except (OSError, ValueError) as exc:
+            self._stop(f"fsync failed: {exc}")
+            return
+        try:
+            fut = asyncio.get_running_loop().run_in_executor(None, _fsync_and_close, fd)
+        except RuntimeError:  # the loop is ending and its executor is shut down: fsync here
+            os.close(fd)
+            self._sync()
+            return
+        self._sync_pending = True
+        fut.add_done_callback(lambda done: self._on_synced(f, done))
+
+    def _on_synced(self, f: BinaryIO, done: asyncio.Future[None]) -> None:
+        self._sync_pending = False
+        exc = None if done.cancelled() else done.exception()
+        if exc is not None:
+            if f is self._file:
+                self._stop(f"fsync failed: {exc}")  # like a failed flush
+                return
+            # rotated or closed meanwhile: the current file is not affected, but this one may
+            # have lost data (and the error may be consumed, so the final fsync may not see it)
+            log.error("tlog: fsync of a file closed meanwhile failed: %s", exc)
+        if self._sync_again:
+            self._sync_again = False
+            self._sync_in_executor()
 
     def _cancel_timer(self) -> None:
         if self._timer is not None:
@@ -175,6 +238,11 @@ class TlogWriter:
         self._cancel_timer()
         f, self._file = self._file, None
         if f is not None:
+            try:  # a final, durable file; blocks the caller (shutdown, SIGHUP, a size rotation)
+                f.flush()
+                os.fsync(f.fileno())
+            except (OSError, ValueError) as exc:
+                self._report(f"flush/fsync at close failed: {exc}")
             try:
                 f.close()
             except OSError as exc:
