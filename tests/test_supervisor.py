@@ -8,6 +8,7 @@ import pytest
 
 from rangeloc_mav.config import EngagementConfig, SafetyConfig
 from rangeloc_mav.service.supervisor import (
+    TRACKING_HOLD_S,
     ArmCommand,
     EngageCommand,
     State,
@@ -28,7 +29,7 @@ def make(policy: str = "wait_for_pilot", **eng: object) -> Supervisor:
 
 def feed(s: Supervisor, t: float, *, mode_ours: bool, flavour: str = "px4", armed: bool = True,
          alt: float = ALT, est: bool = True, converged: bool = False, pos: tuple[float, float] = (0.0, 0.0),
-         heartbeat: bool = True) -> list[object]:
+         heartbeat: bool = True, restarted: bool = False) -> list[object]:
     """Everything fresh at time t."""
     out: list[object] = []
     if heartbeat:
@@ -36,7 +37,7 @@ def feed(s: Supervisor, t: float, *, mode_ours: bool, flavour: str = "px4", arme
                            mode_name="OFFBOARD" if mode_ours else "POSCTL")
     out += s.position(t, pos[0], pos[1], alt)
     out += s.range_received(t)
-    out += s.estimate(t, valid=est, converged=converged)
+    out += s.estimate(t, valid=est, converged=converged, restarted=restarted)
     return out
 
 
@@ -79,8 +80,42 @@ def test_pilot_selects_mode_initialising_then_tracking() -> None:
     assert [c.new for c in changes(acts)] == [State.INITIALISING]
     feed(s, 0.2, mode_ours=True, converged=True)
     assert (s.state, s.stream) == (State.TRACKING, Stream.GUIDANCE)
-    feed(s, 0.3, mode_ours=True, converged=False)  # re-initialised estimator
+    feed(s, 0.3, mode_ours=True, converged=False, restarted=True)  # re-initialised estimator
     assert s.state == State.INITIALISING
+
+
+def test_tracking_rides_out_a_brief_loss_of_converged() -> None:
+    """A converged estimate that is not converged for a range or two (the ring bank's mixture
+    covariance spiking) stays `tracking`: no StateChange, no STATUSTEXT. Sustained for
+    TRACKING_HOLD_S it is `initialising`; a restart, or no valid estimate, leaves at once."""
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    assert s.state == State.TRACKING
+    dt = 0.125  # exact in binary: the hold's end is compared without rounding noise
+    acts = feed(s, dt, mode_ours=True, converged=False) + feed(s, 2 * dt, mode_ours=True, converged=True)
+    assert s.state == State.TRACKING and changes(acts) == []
+    acts = []
+    k = 3
+    while k * dt < 2 * dt + TRACKING_HOLD_S:  # last converged at 2 dt: held for TRACKING_HOLD_S
+        acts += feed(s, k * dt, mode_ours=True, converged=False)
+        assert s.state == State.TRACKING, k * dt
+        k += 1
+    acts += feed(s, k * dt, mode_ours=True, converged=False)
+    assert (s.state, s.stream, s.reason) == (State.INITIALISING, Stream.GUIDANCE, "estimate not converged")
+    assert [(c.new, c.time) for c in changes(acts)] == [(State.INITIALISING, 2 * dt + TRACKING_HOLD_S)]
+    # the hold is counted from the last converged estimate, also on ticks without ranges
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    feed(s, 0.1, mode_ours=True, converged=False)
+    s.tick(0.5)
+    assert s.state == State.TRACKING
+    feed(s, 0.6, mode_ours=True, converged=False, restarted=True)
+    assert s.state == State.INITIALISING
+    # no valid estimate: at once, and holding position
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    feed(s, 0.1, mode_ours=True, est=False)
+    assert (s.state, s.stream, s.reason) == (State.INITIALISING, Stream.HOLD, "no estimate yet")
 
 
 def test_engaged_without_estimate_holds_and_climbing_holds() -> None:

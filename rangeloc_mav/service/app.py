@@ -423,7 +423,8 @@ class Service:
         if est is not None:
             self._record(mm.estimate_record(est))
         valid = est is not None and est.healthy
-        self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged))
+        self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged,
+                                             restarted=up.reinitialised))
         if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:
             self._record_decision(cmd, velocity, m.range_m, pose)
 

@@ -108,6 +108,11 @@ PX4_PRESTREAM_S = 1.5
 COMMAND_RETRY_S = 2.0
 # Horizontal guidance waits while the vehicle is this far below the guidance altitude.
 CLIMB_MARGIN_M = 2.0
+# A converged estimate that drops out of `converged` for less than this stays `tracking`: the ring
+# bank's mixture covariance spikes for a range or two (1.8 -> 5.3 -> 2.8 m on the demo flight), which
+# made the state (and its STATUSTEXT) flap 2-4 times per flight. Both states stream guidance, so this
+# only keeps the reported state honest to the minute, not the second. A restart leaves at once.
+TRACKING_HOLD_S = 1.0
 # A vehicle below this altitude is on the ground (for the takeoff command).
 AIRBORNE_M = 1.0
 
@@ -146,6 +151,7 @@ class Supervisor:
         self._range_time: float | None = None
         self._est_valid = False
         self._est_converged = False
+        self._last_converged: float | None = None  # when the estimate was last converged (TRACKING_HOLD_S)
         self._home = (0.0, 0.0)
         # decisions
         self._latch: str | None = None
@@ -198,9 +204,14 @@ class Supervisor:
         self._range_time = now
         return self._update(now)
 
-    def estimate(self, now: float, *, valid: bool, converged: bool) -> list[Action]:
-        """After each localiser step: is there an estimate to fly on, has it converged."""
+    def estimate(self, now: float, *, valid: bool, converged: bool, restarted: bool = False) -> list[Action]:
+        """After each localiser step: is there an estimate to fly on, has it converged, was the
+        filter restarted (or widened) on this step."""
         self._est_valid, self._est_converged = valid, valid and converged
+        if self._est_converged:
+            self._last_converged = now
+        elif restarted or not valid:
+            self._last_converged = None
         return self._update(now)
 
     def tick(self, now: float) -> list[Action]:
@@ -313,7 +324,10 @@ class Supervisor:
             return State.INITIALISING, Stream.HOLD, "climbing"
         if not self._est_valid:
             return State.INITIALISING, Stream.HOLD, "no estimate yet"
-        if not self._est_converged:
+        if not self._est_converged and not (
+            self.state == State.TRACKING and self._last_converged is not None
+            and now - self._last_converged < TRACKING_HOLD_S
+        ):
             return State.INITIALISING, Stream.GUIDANCE, "estimate not converged"
         return State.TRACKING, Stream.GUIDANCE, "estimate converged"
 
