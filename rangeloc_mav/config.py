@@ -175,7 +175,7 @@ def apply_override(data: dict[str, Any], item: str) -> None:
 class InitConfig:
     """How the estimator starts. `prior`: from position +- position_sigma; `ring`: from ranges alone."""
 
-    mode: Literal["prior", "ring"] = "ring"
+    mode: Literal["prior", "ring"] = "ring"  # prior: from position +- position_sigma; ring: ranges alone
     position: tuple[float, float] | None = None  # m, NED; required for prior (the scenario may supply it)
     position_sigma: float = 10.0  # m, 1-sigma per axis
     velocity: tuple[float, float] = (0.0, 0.0)  # m/s
@@ -254,6 +254,8 @@ class EstimatorConfig:
 class GuidanceConfig:
     """Which heading law flies and its limits."""
 
+    # the heading law: analytic (the paper's), band (the paper's inside a range band, closing range
+    # outside it; docs/band.md), or the baselines pso, orbit, straight (comparisons, not for flight)
     strategy: Literal["analytic", "band", "pso", "orbit", "straight"] = "analytic"
     speed: float = 8.0  # m/s, commanded ground speed (the law wants V_max, Lemma 2)
     max_turn_rate: float = 0.5  # rad/s
@@ -386,7 +388,7 @@ class ServiceGuidanceConfig(GuidanceConfig):
 class EngagementConfig:
     """When the service may take the vehicle. Default: only when the pilot/GCS selects the mode."""
 
-    policy: Literal["wait_for_pilot", "auto_engage"] = "wait_for_pilot"
+    policy: Literal["wait_for_pilot", "auto_engage"] = "wait_for_pilot"  # who selects OFFBOARD/GUIDED
     arm: bool = False  # auto_engage only: arm the vehicle
     takeoff: bool = False  # auto_engage only: take off to takeoff_altitude (needs arm)
     takeoff_altitude: float = 15.0  # m above home

@@ -98,3 +98,5 @@ def test_configuration_reference_lists_every_key_and_is_current() -> None:
         assert f"| `{key}` |" in doc, f"{key} missing from docs/configuration.md"
     assert doc == config_docs.render(), (
         "docs/configuration.md is stale: python -m rangeloc_mav.service.config_docs --write")
+    blank = [key for key, _type, _default, meaning in config_docs.rows() if not meaning.strip()]
+    assert blank == [], f"no trailing comment (the meaning column) in config.py for {blank}"
