@@ -19,25 +19,17 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
-from statistics import NormalDist
 
 import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig, InitConfig
-from rangeloc_mav.estimation.ekf import RangeEKF, process_noise, transition
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_interval, process_noise, transition
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker
 from rangeloc_mav.guidance import optimal_heading
 
 DT, Q, STEPS, JUDGED_FROM = 0.1, 0.05, 300, 50  # s, m^2/s^3, steps (30 s), step (5 s)
 PRIOR_POS, PRIOR_VEL = 2.0, 0.5  # m, m/s
-
-
-def chi2_band(dof: int, prob: float = 0.95) -> tuple[float, float]:
-    """Two-sided chi-square(dof) interval (Wilson-Hilferty), as the tests use."""
-    z = NormalDist().inv_cdf(0.5 * (1.0 + prob))
-    c = 2.0 / (9.0 * dof)
-    return dof * (1 - c - z * math.sqrt(c)) ** 3, dof * (1 - c + z * math.sqrt(c)) ** 3
 
 
 class _Filter:
@@ -111,7 +103,7 @@ def run(kind: str, seed: int) -> np.ndarray:
 def summarise(nees: np.ndarray) -> tuple[float, float]:
     """(fraction of steps after JUDGED_FROM whose run-averaged NEES is inside the band, mean NEES)."""
     runs = nees.shape[0]
-    lo, hi = chi2_band(4 * runs)
+    lo, hi = chi2_interval(4 * runs)
     mean = nees[:, JUDGED_FROM:].mean(axis=0)
     inside = float(np.mean((mean >= lo / runs) & (mean <= hi / runs)))
     return inside, float(mean.mean())

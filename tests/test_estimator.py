@@ -8,15 +8,16 @@ its own.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
-from statistics import NormalDist
+from pathlib import Path
 
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
-from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, chi2_interval, process_noise, transition
 from rangeloc_mav.estimation.initiator import RingBank
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
@@ -27,13 +28,6 @@ from rangeloc_mav.guidance.strategies import GuidanceProblem
 DT = 0.1
 SIGMAS = np.zeros(1000)  # position sigma per step of the last _circle_run (for the gap test)
 PRIOR_POS, PRIOR_VEL = 2.0, 0.5  # m, m/s: the NEES runs start from a prior this good
-
-
-def chi2_band(dof: int, prob: float = 0.95) -> tuple[float, float]:
-    """Two-sided chi-square(dof) interval (Wilson-Hilferty; accurate to <0.1% for dof >= 100)."""
-    z = NormalDist().inv_cdf(0.5 * (1.0 + prob))
-    c = 2.0 / (9.0 * dof)
-    return dof * (1 - c - z * math.sqrt(c)) ** 3, dof * (1 - c + z * math.sqrt(c)) ** 3
 
 
 def prior_config(position: tuple[float, float], sigma: float, vel: tuple[float, float], vsig: float,
@@ -50,6 +44,15 @@ def test_chi2_quantile_known_values() -> None:
     assert chi2_1_quantile(0.95) == pytest.approx(3.841459, abs=1e-5)
     assert chi2_1_quantile(0.99) == pytest.approx(6.634897, abs=1e-5)
     assert chi2_1_quantile(0.9999) == pytest.approx(15.136705, abs=1e-4)
+
+
+def test_chi2_interval_known_values() -> None:
+    lo, hi = chi2_interval(100)  # scipy.stats.chi2.ppf(0.025 / 0.975, 100): 74.2219, 129.5612
+    assert lo == pytest.approx(74.2219, rel=1e-3) and hi == pytest.approx(129.5612, rel=1e-3)
+    lo, hi = chi2_interval(400, 0.99)  # 0.005 / 0.995 quantiles: 330.9028, 476.6064
+    assert lo == pytest.approx(330.9028, rel=1e-4) and hi == pytest.approx(476.6064, rel=1e-4)
+    with pytest.raises(ValueError):
+        chi2_interval(0)
 
 
 def test_process_noise_is_cwna() -> None:
@@ -380,7 +383,7 @@ def _nees_runs(moving: bool, runs: int, steps: int) -> np.ndarray:
 def _fraction_inside(nees: np.ndarray, start: int) -> float:
     runs = nees.shape[0]
     mean = nees[:, start:].mean(axis=0)
-    lo, hi = chi2_band(4 * runs)
+    lo, hi = chi2_interval(4 * runs)
     return float(np.mean((mean >= lo / runs) & (mean <= hi / runs)))
 
 
@@ -447,6 +450,18 @@ def test_nees_circle_geometry_moving() -> None:
     nees = _nees_runs(True, 100, 300)
     inside = _fraction_inside(nees, 50)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
+
+
+def test_nees_study_reproduces_the_test_runs() -> None:
+    """benchmarks/nees_study.py (the table in docs/estimator.md) runs the same draws as these tests."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "nees_study.py"
+    spec = importlib.util.spec_from_file_location("nees_study", path)
+    assert spec is not None and spec.loader is not None
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    np.testing.assert_allclose(study.run("law", 1000), _law_run(1000, 300), rtol=1e-12)
+    circle = _circle_run(1001, True, 0.05, 0.05, 300)[0]
+    np.testing.assert_allclose(study.run("circle", 1001), circle, rtol=1e-12)
 
 
 def test_outliers_raise_final_rmse_by_at_most_20_percent() -> None:
