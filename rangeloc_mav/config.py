@@ -250,13 +250,15 @@ class EstimatorConfig:
                 "must be in [0, 30] s")
 
 
+# pso, orbit and straight are the comparison baselines of the evaluation, not for flight
+StrategyName = Literal["analytic", "band", "pso", "orbit", "straight"]
+
+
 @dataclass(frozen=True)
 class GuidanceConfig:
     """Which heading law flies and its limits."""
 
-    # the heading law: analytic (the paper's), band (the paper's inside a range band, closing range
-    # outside it; docs/band.md), or the baselines pso, orbit, straight (comparisons, not for flight)
-    strategy: Literal["analytic", "band", "pso", "orbit", "straight"] = "analytic"
+    strategy: StrategyName = "analytic"  # analytic: the paper's law; band: docs/band.md; others: baselines
     speed: float = 8.0  # m/s, commanded ground speed (the law wants V_max, Lemma 2)
     max_turn_rate: float = 0.5  # rad/s
     period: float = 0.1  # s, nominal guidance period: target_step = v_target * period
@@ -467,12 +469,10 @@ class AppConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     signing: SigningConfig = field(default_factory=SigningConfig)
-    # the link implementation behind one interface: pymavlink (our codec) or mavsdk (MAVSDK 4.x over
-    # the same transport, docs/mavsdk.md)
-    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
-    # SITL only: the simulated vehicle's clock runs this many times faster than the wall clock;
-    # every service timer (setpoint rate, heartbeat, timeouts) is scaled to the vehicle's clock.
-    time_scale: float = 1.0
+    # one interface, two link implementations over the same transport
+    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"  # our pymavlink codec, or MAVSDK 4.x (mavsdk.md)
+    # every service timer (setpoint rate, heartbeat, timeouts) runs on the vehicle's clock
+    time_scale: float = 1.0  # SITL only: vehicle clock / wall clock (the stub's speed-up); 1 on a vehicle
 
     def __post_init__(self) -> None:
         require(0.1 <= self.time_scale <= 50.0, "time_scale", "must be in [0.1, 50]")

@@ -2,9 +2,8 @@
 
     python -m rangeloc_mav.service.config_docs --write    # docs/configuration.md and the README's block
 
-The meaning and unit come from each field's trailing comment in rangeloc_mav/config.py (or, for a
-field without one, the comment lines right above it), so the reference cannot drift from the code
-(a test compares the file with this output, and fails on a field with no comment).
+The meaning and unit come from each field's trailing comment in rangeloc_mav/config.py, so the
+reference cannot drift from the code (a test compares the file with this output).
 """
 
 from __future__ import annotations
@@ -23,16 +22,10 @@ def _comments(cls: type) -> dict[str, str]:
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):
             continue
-        above: list[str] = []  # the comment lines right above a field, for a field without its own
         for line in inspect.getsource(klass).splitlines():
             m = re.match(r"\s+(\w+): [^=]+=.*?#\s*(.*)$", line)
-            field_line = re.match(r"\s+(\w+): [^=]+=", line)
             if m:
                 out[m.group(1)] = m.group(2).strip()
-            elif field_line and above:
-                out[field_line.group(1)] = " ".join(above)
-            comment = re.match(r"\s+#\s*(.*)$", line)
-            above = [*above, comment.group(1).strip()] if comment else []
     return out
 
 
