@@ -8,26 +8,30 @@ its own.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
-from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, chi2_interval, process_noise, transition
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
 from rangeloc_mav.estimation.initiator import RingBank
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
+from rangeloc_mav.evaluation.nees import (
+    NeesRun,
+    TrackerFilter,
+    band_fractions,
+    chi2_interval,
+    circle_run,
+    law_run,
+)
 from rangeloc_mav.guidance import optimal_heading
 from rangeloc_mav.guidance.band import make_band
 from rangeloc_mav.guidance.strategies import GuidanceProblem
 
 DT = 0.1
-SIGMAS = np.zeros(1000)  # position sigma per step of the last _circle_run (for the gap test)
-PRIOR_POS, PRIOR_VEL = 2.0, 0.5  # m, m/s: the NEES runs start from a prior this good
 
 
 def prior_config(position: tuple[float, float], sigma: float, vel: tuple[float, float], vsig: float,
@@ -53,6 +57,14 @@ def test_chi2_interval_known_values() -> None:
     assert lo == pytest.approx(330.9028, rel=1e-4) and hi == pytest.approx(476.6064, rel=1e-4)
     with pytest.raises(ValueError):
         chi2_interval(0)
+
+
+def test_band_fractions_tell_the_two_sides_apart() -> None:
+    nees = np.random.default_rng(0).chisquare(4, (100, 200))  # a consistent filter's NEES, 4 dof
+    f = band_fractions(nees, 0)
+    assert f.inside >= 0.9 and abs(f.mean - 4.0) < 0.1 and f.inside + f.below + f.above == pytest.approx(1.0)
+    assert band_fractions(1.3 * nees, 0).above > 0.9  # overconfident: P too small by 1.3
+    assert band_fractions(0.7 * nees, 0).below > 0.9  # underconfident
 
 
 def test_process_noise_is_cwna() -> None:
@@ -339,52 +351,13 @@ def test_estimate_at_predicts_without_changing_state() -> None:
 # --- closed-loop simulation ---------------------------------------------------------------------
 
 
-def _circle_run(
-    seed: int, moving: bool, q_true: float, cfg_q: float, steps: int, outliers: float = 0.0,
-    gap: tuple[float, float] | None = None,
-) -> tuple[np.ndarray, np.ndarray, TargetTracker]:
-    """Observer on a 40 m circle (10 m/s) around the target's nominal track; prior init drawn from
-    the prior itself (so the filter is consistent from the start). Returns NEES per step (NaN where
-    no update), position error per step, and the tracker."""
-    rng = np.random.default_rng(seed)
-    noise = rng.normal(0.0, 1.0, steps)
-    bad = rng.random(steps) < outliers
-    x = np.array([0.0, 0.0, 2.0, -1.0]) if moving else np.zeros(4)
-    p0 = np.diag([PRIOR_POS**2, PRIOR_POS**2, PRIOR_VEL**2, PRIOR_VEL**2])
-    x0 = x + rng.multivariate_normal(np.zeros(4), p0)
-    cfg = prior_config((x0[0], x0[1]), PRIOR_POS, (x0[2], x0[3]), PRIOR_VEL, q=cfg_q)
-    tr = TargetTracker(cfg)
-    qd, f = process_noise(q_true, DT), transition(DT)
-    nees = np.full(steps, np.nan)
-    err = np.zeros(steps)
-    for k in range(steps):
-        t = k * DT
-        if k > 0:
-            x = f @ x + (rng.multivariate_normal(np.zeros(4), qd) if q_true > 0 else 0.0)
-        c = (x[0] + 40.0 * math.cos(0.25 * t), x[1] + 40.0 * math.sin(0.25 * t)) if moving else (
-            40.0 * math.cos(0.25 * t), 40.0 * math.sin(0.25 * t))
-        if gap is not None and gap[0] <= t < gap[1]:
-            e = tr.estimate_at(t)
-        else:
-            z = math.hypot(c[0] - x[0], c[1] - x[1]) + noise[k] + (50.0 if bad[k] else 0.0)
-            e = tr.process(RangeMeasurement(t, z), c).estimate
-        d = x - np.array([*e.position, *e.velocity])
-        nees[k] = d @ np.linalg.solve(e.covariance, d)
-        err[k] = math.hypot(d[0], d[1])
-        SIGMAS[k] = e.position_sigma_m
-    return nees, err, tr
-
-
 def _nees_runs(moving: bool, runs: int, steps: int) -> np.ndarray:
     q = 0.05 if moving else 1e-3  # the "stationary" target random-walks with a tiny q, as modelled
-    return np.array([_circle_run(1000 + i, moving, q, q, steps)[0] for i in range(runs)])
+    return np.array([circle_run(1000 + i, moving, q, q, steps).nees for i in range(runs)])
 
 
 def _fraction_inside(nees: np.ndarray, start: int) -> float:
-    runs = nees.shape[0]
-    mean = nees[:, start:].mean(axis=0)
-    lo, hi = chi2_interval(4 * runs)
-    return float(np.mean((mean >= lo / runs) & (mean <= hi / runs)))
+    return band_fractions(nees, start).inside
 
 
 def test_nees_consistency_stationary() -> None:
@@ -394,92 +367,61 @@ def test_nees_consistency_stationary() -> None:
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
 
 
-def _law_run(seed: int, steps: int) -> np.ndarray:
-    """The moving target as the app meets it: the paper's start geometry (observer (20, 50), heading
-    north, 20 m/s, 1 rad/s, Ts 0.1 s) with the paper's law flying on the tracker's estimate; the
-    target starts at the paper's (origin, 5.83 m/s, heading 0.54 rad) and then moves exactly as the
-    filter models it (CWNA, q = 0.05); the prior is drawn from itself, as in _circle_run. Returns
-    NEES per step."""
-    rng = np.random.default_rng(seed)
-    q = 0.05
-    obs, heading = np.array([20.0, 50.0]), 0.0
-    x = np.array([0.0, 0.0, 5.83 * math.cos(0.54), 5.83 * math.sin(0.54)])
-    p0 = np.diag([PRIOR_POS**2, PRIOR_POS**2, PRIOR_VEL**2, PRIOR_VEL**2])
-    x0 = x + rng.multivariate_normal(np.zeros(4), p0)
-    tr = TargetTracker(prior_config((x0[0], x0[1]), PRIOR_POS, (x0[2], x0[3]), PRIOR_VEL, q=q))
-    qd, f = process_noise(q, DT), transition(DT)
-    nees = np.zeros(steps)
-    for k in range(steps):
-        if k > 0:
-            x = f @ x + rng.multivariate_normal(np.zeros(4), qd)
-        z = math.hypot(obs[0] - x[0], obs[1] - x[1]) + rng.normal(0.0, 1.0)
-        e = tr.process(RangeMeasurement(k * DT, z), (float(obs[0]), float(obs[1]))).estimate
-        d = x - np.array([*e.position, *e.velocity])
-        nees[k] = d @ np.linalg.solve(e.covariance, d)
-        rel = (obs[0] - e.position[0], obs[1] - e.position[1])
-        heading = optimal_heading(rel, (e.velocity[0] * DT, e.velocity[1] * DT), heading, 20.0, DT, 1.0)
-        obs = obs + 20.0 * DT * np.array([math.cos(heading), math.sin(heading)])
-    return nees
-
-
 def test_nees_consistency_moving() -> None:
-    """Issue 3's moving-target NEES, on the geometry the app flies: the law on the estimate (see
-    _law_run). Same seeds, prior, q and judged window (after 5 s) as the circle run below; measured
-    96% of steps inside, mean NEES 3.93 after 5 s (other 100-seed sets: 95%, 86%, 94%, 97%; means
-    3.86-4.02: a consistent filter's spread on this criterion). docs/estimator.md has the figures."""
-    nees = np.array([_law_run(1000 + i, 300) for i in range(100)])
+    """Issue 3's moving-target NEES on the paper's Section 5 scenario in closed loop: the law flying
+    on the tracker's estimate (evaluation/nees.py law_run). Seeds, prior (drawn from itself), q and
+    judged window (after 5 s) are the circle run's below; only the observer's path differs. Measured
+    96% of steps inside, mean NEES 3.93 after 5 s; other 100-seed sets 86-97%, means 3.86-4.02
+    (benchmarks/nees_study.py; docs/estimator.md)."""
+    nees = np.array([law_run(1000 + i, 300)[0].nees for i in range(100)])
     inside = _fraction_inside(nees, 50)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
-def test_nees_circle_geometry_mean_close_to_dof() -> None:
+@pytest.fixture(scope="module")
+def circle_moving_nees() -> np.ndarray:
+    return _nees_runs(True, 100, 300)
+
+
+def test_nees_circle_geometry_mean_close_to_dof(circle_moving_nees: np.ndarray) -> None:
     # the circle run (observer circling the true target at 40 m): mean NEES within 25% of 4 after 5 s
-    nees = _nees_runs(True, 100, 300)
-    assert 3.5 <= float(nees[:, 50:].mean()) <= 5.0
+    assert 3.5 <= float(circle_moving_nees[:, 50:].mean()) <= 5.0
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "a known limit of an EKF, kept as a stress case: on this geometry (the observer circling the true "
-    "target at 40 m, 0.25 rad/s; the tangential sigma stays ~2 m, 5% of the range) it is ~4% "
-    "overconfident: 88% of steps inside, mean NEES 4.15 after 5 s. A linear KF linearised at the true "
-    "position on the same draws gets 93% and 4.00; second-order terms, sigma points, an iterated update "
-    "and a 3-5 component Gaussian sum were tried (docs/estimator.md). Flying the law "
-    "(test_nees_consistency_moving) keeps the filter consistent"))
-def test_nees_circle_geometry_moving() -> None:
-    nees = _nees_runs(True, 100, 300)
-    inside = _fraction_inside(nees, 50)
+    "a known limit of an EKF, kept as a stress case: with the observer circling the true target at "
+    "40 m and 0.25 rad/s the tangential sigma stays ~2 m, 5% of the range, and the EKF is overconfident: "
+    "88% of steps inside, mean NEES 4.15 after 5 s, where a linear KF linearised at the true position "
+    "on the same draws gets 93% and 4.00 (4% here, 4-7% over five seed sets). Second-order terms, "
+    "sigma points, an iterated update and a 5-component Gaussian sum were tried (docs/estimator.md)"))
+def test_nees_circle_geometry_moving(circle_moving_nees: np.ndarray) -> None:
+    inside = _fraction_inside(circle_moving_nees, 50)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
-
-
-def test_nees_study_reproduces_the_test_runs() -> None:
-    """benchmarks/nees_study.py (the table in docs/estimator.md) runs the same draws as these tests."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "nees_study.py"
-    spec = importlib.util.spec_from_file_location("nees_study", path)
-    assert spec is not None and spec.loader is not None
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
-    np.testing.assert_allclose(study.run("law", 1000), _law_run(1000, 300), rtol=1e-12)
-    circle = _circle_run(1001, True, 0.05, 0.05, 300)[0]
-    np.testing.assert_allclose(study.run("circle", 1001), circle, rtol=1e-12)
 
 
 def test_outliers_raise_final_rmse_by_at_most_20_percent() -> None:
     runs, steps = 100, 300
-    clean = np.array([_circle_run(2000 + i, True, 0.05, 0.05, steps)[1][-1] for i in range(runs)])
-    dirty_runs = [_circle_run(2000 + i, True, 0.05, 0.05, steps, outliers=0.05) for i in range(runs)]
-    dirty = np.array([r[1][-1] for r in dirty_runs])
+    clean = np.array([circle_run(2000 + i, True, 0.05, 0.05, steps).error[-1] for i in range(runs)])
+    dirty_runs = [circle_run(2000 + i, True, 0.05, 0.05, steps, outliers=0.05) for i in range(runs)]
+    dirty = np.array([r.error[-1] for r in dirty_runs])
     rmse_c, rmse_d = math.sqrt(np.mean(clean**2)), math.sqrt(np.mean(dirty**2))
     assert rmse_d <= 1.2 * rmse_c, (rmse_c, rmse_d)
-    gated = sum(r[2].rejections_by_reason.get(GATE_REASON, 0) for r in dirty_runs)
+    trackers = [_tracker(r) for r in dirty_runs]
+    gated = sum(tr.rejections_by_reason.get(GATE_REASON, 0) for tr in trackers)
     assert gated >= 0.04 * runs * steps  # the +50 m readings were gated, not absorbed
-    assert all(r[2].reinitialisations == 0 for r in dirty_runs)
+    assert all(tr.reinitialisations == 0 for tr in trackers)
+
+
+def _tracker(run: NeesRun) -> TargetTracker:
+    assert isinstance(run.filter, TrackerFilter)
+    return run.filter.tracker
 
 
 def test_three_second_gap_predicts_only_and_recovers() -> None:
     steps = 300
-    nees, err, tr = _circle_run(7, True, 0.05, 0.05, steps, gap=(10.0, 13.0))
-    sig = SIGMAS[:steps].copy()
+    run = circle_run(7, True, 0.05, 0.05, steps, gap=(10.0, 13.0))
+    nees, err, sig, tr = run.nees, run.error, run.sigma, _tracker(run)
     assert tr.accepted == steps - 30 and tr.rejected == 0 and tr.reinitialisations == 0
     assert np.all(np.diff(sig[100:130]) > 0)  # predicting only: the uncertainty grows every step
     assert sig[129] > 1.5 * sig[99]

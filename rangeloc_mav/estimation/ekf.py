@@ -57,17 +57,6 @@ def chi2_1_quantile(p: float) -> float:
     return NormalDist().inv_cdf(0.5 * (1.0 + p)) ** 2
 
 
-def chi2_interval(dof: int, prob: float = 0.95) -> tuple[float, float]:
-    """Two-sided interval holding a chi-square(dof) variable with probability prob (Wilson-Hilferty
-    cube-root normal approximation; within 0.1% for dof >= 100): the band an N-run average of a
-    d-dof NEES is checked against, as chi2_interval(N d) / N."""
-    if dof < 1 or not 0.0 < prob < 1.0:
-        raise ValueError(f"need dof >= 1 and 0 < prob < 1, got {dof}, {prob}")
-    z = NormalDist().inv_cdf(0.5 * (1.0 + prob))
-    c = 2.0 / (9.0 * dof)
-    return dof * (1 - c - z * math.sqrt(c)) ** 3, dof * (1 - c + z * math.sqrt(c)) ** 3
-
-
 def process_noise(q: float, dt: float) -> np.ndarray:
     """Eq. (2): discretised continuous white-noise acceleration, spectral density q (m^2/s^3)."""
     a, b, c = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
