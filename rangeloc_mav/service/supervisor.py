@@ -111,7 +111,7 @@ CLIMB_MARGIN_M = 2.0
 # A converged estimate that drops out of `converged` for less than this stays `tracking`: the ring
 # bank's mixture covariance spikes for a range or two (1.8 -> 5.3 -> 2.8 m on the demo flight), which
 # made the state (and its STATUSTEXT) flap 2-4 times per flight. Both states stream guidance, so this
-# only keeps the reported state honest to the minute, not the second. A restart leaves at once.
+# trades at most 1 s of reporting lag for no flapping. A restart or widening leaves at once.
 TRACKING_HOLD_S = 1.0
 # A vehicle below this altitude is on the ground (for the takeoff command).
 AIRBORNE_M = 1.0
