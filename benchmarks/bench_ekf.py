@@ -42,7 +42,7 @@ def bench_default_ekf(repeats: int = REPEATS, steps: int = STEPS) -> float:
     then the health check twice (after the update and for the estimate; the second hits the cache)."""
     t, obs, z = _scenario(steps)
     gate = chi2_1_quantile(EstimatorConfig().gate_probability)
-    observers = [(float(a), float(b)) for a, b in obs]
+    observers = [(float(a), float(b), 0.0) for a, b in obs]
     zs = [float(v) for v in z]
     runs = []
     for _ in range(repeats):
@@ -66,7 +66,7 @@ def bench_tracker(repeats: int = REPEATS, steps: int = STEPS, window: bool = Fal
                                                velocity_sigma=1.0))
     n_window = round(cfg.batch_window / (t[1] - t[0])) + 1
     ms = [RangeMeasurement(float(a), float(b)) for a, b in zip(t, z, strict=True)]
-    observers = [(float(a), float(b)) for a, b in obs]
+    observers = [(float(a), float(b), 0.0) for a, b in obs]
     runs = []
     for _ in range(repeats):
         tr = TargetTracker(cfg)
@@ -92,8 +92,8 @@ def bench_ring_bank(repeats: int = REPEATS) -> tuple[float, float, float, int]:
     _t, obs, _z = _scenario(STEPS)
     straight = 30
     # 3 s straight at 10 m/s ending where the circle starts, then the circle
-    pre = [(40.0, -10.0 * (straight - k) * DT_S) for k in range(straight)]
-    observers = pre + [(float(a), float(b)) for a, b in obs]
+    pre = [(40.0, -10.0 * (straight - k) * DT_S, 0.0) for k in range(straight)]
+    observers = pre + [(float(a), float(b), 0.0) for a, b in obs]
     noise = np.random.default_rng(2).normal(0.0, SIGMA, len(observers))
     ms = [RangeMeasurement(k * DT_S, float(np.hypot(*o)) + float(e))
           for k, (o, e) in enumerate(zip(observers, noise, strict=True))]

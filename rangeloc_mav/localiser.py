@@ -24,12 +24,19 @@ _MIN_STEP_S = 1e-3
 
 @dataclass(frozen=True, slots=True)
 class OwnState:
-    """The observer at one instant: local NED position (m), velocity (m/s), heading (rad)."""
+    """The observer at one instant: local NED horizontal position (m) and down (m), velocity (m/s),
+    heading (rad). The estimator uses the full 3-D position (a slant range); the guidance the
+    horizontal part."""
 
     time_s: float
     position: tuple[float, float]
     velocity: tuple[float, float] = (0.0, 0.0)
     heading: float = 0.0
+    down: float = 0.0
+
+    @property
+    def ned(self) -> tuple[float, float, float]:
+        return (self.position[0], self.position[1], self.down)
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,7 +81,7 @@ class Localiser:
 
     def step(self, measurement: RangeMeasurement, own: OwnState) -> StepResult:
         """Use one range taken at `own.time_s` from `own.position`; return the next command."""
-        update = self.tracker.process(measurement, own.position)
+        update = self.tracker.process(measurement, own.ned)
         est = update.estimate
         if est is None or not est.healthy:
             return StepResult(update, None)

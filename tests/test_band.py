@@ -126,9 +126,11 @@ def test_closed_loop_band_holds_turn_limit_and_few_switches() -> None:
         rec = run_closed_loop(scn, "band", run_seed(0, i), record_problems=True)
         # the turn limit, every step
         assert np.max(np.abs(rec.turn_rate)) <= g.max_turn_rate + 1e-9
-        # the band holds once settled (the true range; 5 m for the estimate's error and overshoot)
+        # the band holds once settled (the true horizontal range: the band's edges are horizontal;
+        # 5 m for the estimate's error and overshoot)
         settled = rec.time_s >= 25.0
-        r = rec.true_range_m[settled]
+        rel = rec.observer[settled] - rec.target[settled, :2]
+        r = np.hypot(rel[:, 0], rel[:, 1])
         assert r.min() >= g.standoff_min - 5.0 and r.max() <= g.range_max + 5.0
         # no chattering: each change of branch family is a few per band crossing, not per step
         fam = ["in" if d.family not in ("band_close", "band_open") else d.family for _, d in rec.problems]

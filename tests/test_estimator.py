@@ -88,7 +88,7 @@ def test_matches_filterpy_generic_predict_update() -> None:
     for k in range(50):
         dt = 0.05 + 0.1 * (k % 3)
         t += dt
-        obs = (30.0 * math.cos(0.2 * t), 30.0 * math.sin(0.2 * t))
+        obs = (30.0 * math.cos(0.2 * t), 30.0 * math.sin(0.2 * t), 0.0)
         z = float(rng.uniform(20, 40))
         ours.predict(t)
         ok, _, _ = ours.update(z, 1.5, obs)
@@ -111,7 +111,7 @@ def test_matches_filterpy_generic_predict_update() -> None:
 def test_gated_update_leaves_state_and_health_detects_problems() -> None:
     f = RangeEKF(np.array([0.0, 0.0, 0.0, 0.0]), np.eye(4), 0.0, q=0.1)
     x, p = f.x.copy(), f.P.copy()
-    ok, nis, _ = f.update(100.0, 1.0, (50.0, 0.0), gate=chi2_1_quantile(0.9999))
+    ok, nis, _ = f.update(100.0, 1.0, (50.0, 0.0, 0.0), gate=chi2_1_quantile(0.9999))
     assert not ok and nis > 1000
     np.testing.assert_array_equal(f.x, x)
     np.testing.assert_array_equal(f.P, p)
@@ -135,7 +135,7 @@ def _started_tracker() -> TargetTracker:
     # and only a filter that has been converged for inflate_min_track s is inflated (not restarted)
     cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0, converged_radius=5.0)
     tr = TargetTracker(cfg)
-    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
+    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0, 0.0)).accepted
     return tr
 
 
@@ -168,7 +168,7 @@ def test_invalid_ranges_rejected_before_the_filter(
     monkeypatch.setattr(f.kf, "predict", boom)
     monkeypatch.setattr(f.kf, "update", boom)
     for _ in range(30):  # many in a row: garbage readings must not trigger re-initialisation
-        u = tr.process(RangeMeasurement(1.0, range_m, sigma), (40.0, 1.0))
+        u = tr.process(RangeMeasurement(1.0, range_m, sigma), (40.0, 1.0, 0.0))
         assert not u.accepted and u.rejection is not None and u.rejection.reason == reason
         assert not u.reinitialised and u.estimate is not None
     assert tr.rejected == 30 and tr.accepted == 1 and tr.rejections_by_reason == {reason: 30}
@@ -180,26 +180,26 @@ def test_invalid_ranges_rejected_before_the_filter(
 
 def test_nonfinite_observer_and_time_rejected() -> None:
     tr = _started_tracker()
-    u = tr.process(RangeMeasurement(1.0, 40.0), (math.nan, 0.0))
+    u = tr.process(RangeMeasurement(1.0, 40.0), (math.nan, 0.0, 0.0))
     assert u.rejection.reason == "observer position not finite"
-    assert tr.process(RangeMeasurement(math.inf, 40.0), (40.0, 0.0)).rejection.reason == "time not finite"
+    assert tr.process(RangeMeasurement(math.inf, 40.0), (40.0, 0.0, 0.0)).rejection.reason == "time not finite"
     assert tr.rejected == 2
 
 
 def test_invalid_first_range_gives_no_estimate() -> None:
     tr = TargetTracker(EstimatorConfig())
-    u = tr.process(RangeMeasurement(0.0, math.nan), (0.0, 0.0))
+    u = tr.process(RangeMeasurement(0.0, math.nan), (0.0, 0.0, 0.0))
     assert not u.accepted and u.estimate is None and tr.mode == "empty"
 
 
 def test_time_backwards_and_long_gap_reinitialise() -> None:
     tr = _started_tracker()
-    assert tr.process(RangeMeasurement(0.1, 40.0), (40.0, 2.0)).accepted
-    u = tr.process(RangeMeasurement(0.05, 40.0), (40.0, 4.0))  # autopilot reboot: time_boot_ms restarts
+    assert tr.process(RangeMeasurement(0.1, 40.0), (40.0, 2.0, 0.0)).accepted
+    u = tr.process(RangeMeasurement(0.05, 40.0), (40.0, 4.0, 0.0))  # autopilot reboot: time_boot_ms restarts
     assert u.accepted and u.reinitialised and tr.reinitialisations == 1
     assert tr.last_reinit_reason == "time went backwards" and tr.time_s == 0.05
     assert tr.mode == "ring"  # default reinit_mode
-    u = tr.process(RangeMeasurement(0.05 + 31.0, 40.0), (40.0, 4.0))
+    u = tr.process(RangeMeasurement(0.05 + 31.0, 40.0), (40.0, 4.0, 0.0))
     assert u.reinitialised and tr.last_reinit_reason == "gap longer than max_predict_gap"
 
 
@@ -208,12 +208,12 @@ def test_consecutive_rejections_reinitialise() -> None:
     cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0,
                        rejection_recovery="restart")
     tr = TargetTracker(cfg)
-    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
+    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0, 0.0)).accepted
     n = tr.config.max_consecutive_rejections
     for k in range(1, n):
-        u = tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0))  # 100 m off: gated
+        u = tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0, 0.0))  # 100 m off: gated
         assert not u.accepted and u.rejection.reason == GATE_REASON and u.rejection.nis > 1000
-    u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0))
+    u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0, 0.0))
     assert u.accepted and u.reinitialised and tr.last_reinit_reason == "too many consecutive rejections"
     assert tr.rejections_by_reason == {GATE_REASON: n - 1} and tr.mode == "ring"
 
@@ -225,7 +225,7 @@ def _tracked_tracker(seconds: float) -> tuple[TargetTracker, float]:
     k = 0
     for k in range(1, round(seconds / DT) + 1):
         t = k * DT
-        assert tr.process(RangeMeasurement(t, 40.0), _on_circle(t)).accepted
+        assert tr.process(RangeMeasurement(t, 40.0), (*_on_circle(t), 0.0)).accepted
     return tr, k * DT
 
 
@@ -241,9 +241,9 @@ def test_consecutive_rejections_inflate_first_then_restart() -> None:
     n = tr.config.max_consecutive_rejections
     f = tr.filter
     for k in range(1, n):
-        assert not tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), _on_circle(t0 + 0.1 * k)).accepted
+        assert not tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), (*_on_circle(t0 + 0.1 * k), 0.0)).accepted
     t0 += 0.1 * n
-    u = tr.process(RangeMeasurement(t0, 140.0), _on_circle(t0))
+    u = tr.process(RangeMeasurement(t0, 140.0), (*_on_circle(t0), 0.0))
     assert u.accepted and u.reinitialised and tr.mode == "ekf" and tr.filter is f
     assert tr.last_reinit_reason == "too many consecutive rejections (covariance inflated)"
     assert u.estimate.position_sigma_m > 50.0  # widened to the 100 m disagreement
@@ -254,7 +254,7 @@ def test_consecutive_rejections_inflate_first_then_restart() -> None:
         t = t0 + 0.1 * k
         c = _on_circle(t)
         z = math.hypot(tr.filter.x[0] - c[0], tr.filter.x[1] - c[1]) + 100.0
-        u = tr.process(RangeMeasurement(t, z), c)
+        u = tr.process(RangeMeasurement(t, z), (*c, 0.0))
     assert u.reinitialised and tr.mode == "ring"
     assert tr.last_reinit_reason == "too many consecutive rejections"
     assert tr.reinitialisations == 2
@@ -268,7 +268,7 @@ def test_a_young_filter_is_restarted_not_inflated(tracked: float, inflated: bool
     tr, t0 = _tracked_tracker(tracked)
     n = tr.config.max_consecutive_rejections
     for k in range(1, n + 1):
-        u = tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), _on_circle(t0 + 0.1 * k))
+        u = tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), (*_on_circle(t0 + 0.1 * k), 0.0))
     assert u.reinitialised
     assert (tr.mode == "ekf") is inflated
     assert tr.last_reinit_reason == ("too many consecutive rejections (covariance inflated)" if inflated
@@ -283,19 +283,19 @@ def test_outlier_burst_goes_back_to_the_kept_track(revert: int) -> None:
     revert (inflate_revert 0) the inflated filter keeps the outlier's error."""
     cfg = dataclasses.replace(_started_tracker().config, inflate_revert=revert)
     tr = TargetTracker(cfg)
-    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0)).accepted
+    assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0, 0.0)).accepted
     t = 0.0
     for k in range(1, 121):  # 12 s on the circle
         t = k * DT
-        tr.process(RangeMeasurement(t, 40.0), _on_circle(t))
+        tr.process(RangeMeasurement(t, 40.0), (*_on_circle(t), 0.0))
     n = cfg.max_consecutive_rejections
     for k in range(1, n + 1):  # the burst: exactly one run of rejections, then the inflation
         t = (120 + k) * DT
-        tr.process(RangeMeasurement(t, 65.0), _on_circle(t))
+        tr.process(RangeMeasurement(t, 65.0), (*_on_circle(t), 0.0))
     assert tr.last_reinit_reason == "too many consecutive rejections (covariance inflated)"
     for k in range(1, 31):  # 3 s of good ranges
         t = (120 + n + k) * DT
-        tr.process(RangeMeasurement(t, 40.0), _on_circle(t))
+        tr.process(RangeMeasurement(t, 40.0), (*_on_circle(t), 0.0))
     e = tr.estimate()
     err = math.hypot(*e.position)
     if revert:
@@ -316,7 +316,7 @@ def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | Non
     for k in range(31):
         t = k * DT
         c = (40.0 * math.cos(0.5 * t), 40.0 * math.sin(0.5 * t))
-        e = tr.process(RangeMeasurement(t, math.hypot(c[0] - tgt[0], c[1] - tgt[1]), 0.1), c).estimate
+        e = tr.process(RangeMeasurement(t, math.hypot(c[0] - tgt[0], c[1] - tgt[1]), 0.1), (*c, 0.0)).estimate
     err = math.hypot(e.position[0] - tgt[0], e.position[1] - tgt[1])
     if limit is None:
         assert err > 0.1  # the baseline really is worse: the test above can fail
@@ -327,13 +327,13 @@ def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | Non
 def test_nan_in_filter_reinitialises() -> None:
     tr = _started_tracker()
     tr.filter.kf.P = np.full((4, 4), np.nan)
-    u = tr.process(RangeMeasurement(0.1, 40.0), (40.0, 0.0))
+    u = tr.process(RangeMeasurement(0.1, 40.0), (40.0, 0.0, 0.0))
     assert u.reinitialised and tr.last_reinit_reason.startswith("unhealthy") and u.estimate.healthy
 
 
 def test_prior_without_position_falls_back_to_ring() -> None:
     tr = TargetTracker(EstimatorConfig(init=InitConfig(mode="prior", position=None)))
-    u = tr.process(RangeMeasurement(0.0, 50.0), (0.0, 0.0))
+    u = tr.process(RangeMeasurement(0.0, 50.0), (0.0, 0.0, 0.0))
     assert u.accepted and tr.mode == "ring" and not u.reinitialised
     assert math.hypot(*u.estimate.position) == pytest.approx(50.0)
 
@@ -452,7 +452,7 @@ def _ring_run(seed: int, random_target: bool, t_end: float, sigma_r: float = 1.0
     err = np.zeros(steps)
     for k in range(steps):
         z = math.hypot(*(obs - tgt)) + rng.normal(0.0, sigma_r)
-        e = tr.process(RangeMeasurement(k * DT, z), (float(obs[0]), float(obs[1]))).estimate
+        e = tr.process(RangeMeasurement(k * DT, z), (float(obs[0]), float(obs[1]), 0.0)).estimate
         err[k] = math.hypot(e.position[0] - tgt[0], e.position[1] - tgt[1])
         rel = (obs[0] - e.position[0], obs[1] - e.position[1])
         step = (e.velocity[0] * DT, e.velocity[1] * DT)
@@ -503,7 +503,7 @@ def test_straight_path_keeps_the_mirror_alive() -> None:
     for k in range(100):
         obs = (-50.0 + 10.0 * k * DT, 0.0)
         z = math.hypot(obs[0] - tgt[0], obs[1] - tgt[1]) + rng.normal(0.0, 1.0)
-        e = tr.process(RangeMeasurement(k * DT, z), obs).estimate
+        e = tr.process(RangeMeasurement(k * DT, z), (*obs, 0.0)).estimate
     assert tr.mode == "ring"  # not collapsed: the path never turned
     # the estimate is a hypothesis on the ring (with unknown velocity a straight path leaves more
     # than the mirror open), not the mean of the mirror pair, which lies near the observer's line
@@ -534,7 +534,7 @@ class _ReferenceBank:
         self.logw = np.full(n, -math.log(n))
         self.prune = math.log(cfg.init.ring_prune_weight)
 
-    def process(self, z: float, sigma: float, obs: tuple[float, float], t: float,
+    def process(self, z: float, sigma: float, obs: tuple[float, float, float], t: float,
                 gate: float) -> tuple[bool, float]:
         for f in self.filters:
             f.predict(t)
@@ -576,8 +576,8 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) ->
     tgt, vt = np.array([30.0, 45.0]), np.array([1.5, -0.8])
     obs = np.array([0.0, 0.0])
     z0 = math.hypot(*(obs - tgt))
-    new = RingBank(cfg, z0, 1.0, 0.0, (0.0, 0.0))
-    ref = _ReferenceBank(cfg, z0, 1.0, 0.0, (0.0, 0.0))
+    new = RingBank(cfg, z0, 1.0, 0.0, (0.0, 0.0, 0.0))
+    ref = _ReferenceBank(cfg, z0, 1.0, 0.0, (0.0, 0.0, 0.0))
     t, heading, sizes, rejected = 0.0, 0.0, set(), 0
     for k in range(1, 150):
         dt = 0.1 if k % 7 else 0.25
@@ -588,7 +588,7 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) ->
             obs = new.x[0, :2].copy()
         tgt = tgt + vt * dt
         z = math.hypot(*(obs - tgt)) + rng.normal(0.0, 1.0) + (80.0 if k % 25 == 0 else 0.0)
-        o = (float(obs[0]), float(obs[1]))
+        o = (float(obs[0]), float(obs[1]), 0.0)
         a = new.process(z, 1.0, o, t, gate)
         b = ref.process(z, 1.0, o, t, gate)
         assert a[0] == b[0] and a[1] == pytest.approx(b[1], rel=1e-9, abs=1e-9)
@@ -617,6 +617,6 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) ->
 
 
 def test_tracker_update_is_frozen() -> None:
-    u = _started_tracker().process(RangeMeasurement(0.1, 40.0), (40.0, 1.0))
+    u = _started_tracker().process(RangeMeasurement(0.1, 40.0), (40.0, 1.0, 0.0))
     with pytest.raises(dataclasses.FrozenInstanceError):
         u.accepted = False  # type: ignore[misc]

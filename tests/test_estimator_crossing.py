@@ -56,9 +56,9 @@ def test_consistency_monitor_restarts_a_filter_that_fits_its_ranges_badly() -> N
     init = InitConfig(mode="prior", position=(0.0, 0.0), position_sigma=0.5, velocity_sigma=0.05)
     cfg = EstimatorConfig(init=init, q=1e-6, batch_window=0.0, converged_radius=5.0)
     tr = TargetTracker(cfg)
-    assert tr.process(RangeMeasurement(0.0, 40.0), _circle(0.0)).accepted
+    assert tr.process(RangeMeasurement(0.0, 40.0), (*_circle(0.0), 0.0)).accepted
     for k in range(1, 31):  # consistent ranges: converged
-        u = tr.process(RangeMeasurement(0.1 * k, 40.0), _circle(0.1 * k))
+        u = tr.process(RangeMeasurement(0.1 * k, 40.0), (*_circle(0.1 * k), 0.0))
     assert u.estimate.converged and tr.mean_nis() < 1.0
     for k in range(31, 31 + cfg.consistency_window):
         t = 0.1 * k
@@ -68,7 +68,7 @@ def test_consistency_monitor_restarts_a_filter_that_fits_its_ranges_badly() -> N
         s = float(np.array([*(x[:2] - c) / math.hypot(*(x[:2] - c))]) @ p[:2, :2]
                   @ ((x[:2] - c) / math.hypot(*(x[:2] - c)))) + cfg.sigma_r**2
         z = math.hypot(*(x[:2] - c)) + 3.0 * math.sqrt(s)
-        u = tr.process(RangeMeasurement(t, z), c)
+        u = tr.process(RangeMeasurement(t, z), (*c, 0.0))
         assert u.accepted
         if u.reinitialised:
             break

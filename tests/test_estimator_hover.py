@@ -17,15 +17,21 @@ from rangeloc_mav.config import EstimatorConfig
 from rangeloc_mav.estimation.initiator import RingBank
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker
-from rangeloc_mav.evaluation.replay import replay_tlog
+from rangeloc_mav.evaluation.replay import load_config, replay_tlog
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 TLOG = FIXTURES / "e2e-ardupilot-hover-start.tlog"
 TRUTH = FIXTURES / "e2e-ardupilot-hover-start-truth.csv"
 
 
+# The flight was recorded when the stub sent horizontal ranges, with the vehicle at 10 m the whole time:
+# the same ranges as slant ones to a target at the vehicle's altitude, known exactly.
+HORIZONTAL_AT_10M = ("estimator.target_altitude=10", "estimator.target_altitude_sigma=0")
+
+
 def test_live_hover_start_keeps_its_track() -> None:
-    rep = replay_tlog(TLOG, truth=TRUTH)  # the service's estimator defaults, as the flight ran
+    # the service's estimator defaults, as the flight ran, with the geometry the recording had
+    rep = replay_tlog(TLOG, app_config=load_config(None, HORIZONTAL_AT_10M), truth=TRUTH)
     assert rep.truth is not None
     tc = rep.truth
     print(f"restarts {rep.reinitialisations}; final {tc.final_error_m:.2f} m; "
@@ -43,7 +49,7 @@ def _fly(hover_s: float, until: float) -> TargetTracker:
         t = 0.1 * k
         obs = (10.0 * max(t - hover_s, 0.0), 0.0)
         tgt = (40.0, 3.0 * t)
-        tr.process(RangeMeasurement(t, math.hypot(tgt[0] - obs[0], tgt[1] - obs[1])), obs)
+        tr.process(RangeMeasurement(t, math.hypot(tgt[0] - obs[0], tgt[1] - obs[1])), (*obs, 0.0))
     return tr
 
 
@@ -60,11 +66,11 @@ def test_bank_is_reopened_when_the_observer_leaves_a_hover() -> None:
 def test_bank_of_a_moving_observer_is_not_reopened() -> None:
     cfg = EstimatorConfig()
     for hover_s in (0.0, RingBank.HOVER_RESTART_S - 0.3):  # moving at once; hovered < HOVER_RESTART_S
-        bank = RingBank(cfg, 40.0, 1.0, 0.0, (0.0, 0.0))
+        bank = RingBank(cfg, 40.0, 1.0, 0.0, (0.0, 0.0, 0.0))
         asked = []
         for k in range(1, 21):
             t = 0.1 * k
-            obs = (10.0 * max(t - hover_s, 0.0), 0.0)
+            obs = (10.0 * max(t - hover_s, 0.0), 0.0, 0.0)
             bank.time_s = t
             asked.append(bank.left_hover(obs))
         assert not any(asked)

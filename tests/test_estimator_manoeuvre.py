@@ -56,7 +56,7 @@ def _run(cfg: EstimatorConfig, until: float) -> TargetTracker:
     for k in range(round(until / 0.1) + 1):
         t = 0.1 * k
         c, p = _circle(t), _target(t)
-        tr.process(RangeMeasurement(t, math.hypot(p[0] - c[0], p[1] - c[1])), c)
+        tr.process(RangeMeasurement(t, math.hypot(p[0] - c[0], p[1] - c[1])), (*c, 0.0))
         if k == round(11.9 / 0.1):
             assert tr.estimate().converged and tr.reinitialisations == 0
     return tr

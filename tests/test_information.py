@@ -65,8 +65,8 @@ def test_metric_input_errors() -> None:
         PosteriorCRLB(np.zeros((4, 4)), 0.1, 1.0)
     with pytest.raises(ValueError, match="dt must be finite and >= 0"):
         PosteriorCRLB(np.eye(4), 0.1, 1.0).step(-1.0, (1.0, 0.0))
-    with pytest.raises(ValueError, match=r"shape \(N, 2\)"):
-        pcrlb_series(np.zeros((3, 3)), 0.1, np.eye(4), 0.1, 1.0)
+    with pytest.raises(ValueError, match=r"shape \(N, 2\) or \(N, 3\)"):
+        pcrlb_series(np.zeros((3, 4)), 0.1, np.eye(4), 0.1, 1.0)
 
 
 P0 = np.diag([100.0, 100.0, 4.0, 4.0])

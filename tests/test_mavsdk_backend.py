@@ -25,7 +25,7 @@ from rangeloc_mav.service import demo
 pytest.importorskip("mavsdk.asyncio")
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER = REPO / "config" / "scenarios" / "paper.yaml"
+PAPER = REPO / "config" / "scenarios" / "ring-start.yaml"  # the real geometry: 15 m up, slant ranges
 SPEEDUP = 8.0
 ERROR_BOUND_M = 3.0  # as the pymavlink e2e tests: final estimate vs truth after 25 s of guidance
 TURN_RATE = 1.0  # rad/s, the paper scenario's limit

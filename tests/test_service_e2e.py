@@ -25,7 +25,7 @@ from rangeloc_mav.service import demo
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(90)]
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER = REPO / "config" / "scenarios" / "paper.yaml"
+PAPER = REPO / "config" / "scenarios" / "ring-start.yaml"  # the real geometry: 15 m up, slant ranges
 SPEEDUP = 8.0
 ERROR_BOUND_M = 6.0  # final estimate vs truth after 30 s (typically 0.1-2 m; up to ~5 m seen when the
 # ring-bank start collapses onto a biased hypothesis, an estimator matter)

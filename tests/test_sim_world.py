@@ -130,26 +130,35 @@ def test_target_scheduled_manoeuvres() -> None:
 
 
 def _samples(params: SensorParams, n: int, seed: int = 3, r: float = 50.0) -> list:
+    """Readings of a target r m away horizontally, from 10 m above it."""
     s = RangeSensor(params, np.random.default_rng(seed))
     return [s.measure(i * 0.1, (0.0, 0.0, -10.0), (r, 0.0, 0.0)) for i in range(n)]
 
 
+def _plane(**kw: float) -> SensorParams:
+    """The paper's horizontal range (the statistics below are about the noise, not the geometry)."""
+    return SensorParams(geometry="horizontal", **kw)
+
+
 def test_sensor_noise_bias_statistics() -> None:
-    out = _samples(SensorParams(sigma=1.5, bias=0.4), 20000)
+    out = _samples(_plane(sigma=1.5, bias=0.4), 20000)
     err = np.array([m.range - 50.0 for m in out])
     assert err.mean() == pytest.approx(0.4, abs=0.05)  # 5 sigma of the mean's 0.0106
     assert err.std() == pytest.approx(1.5, rel=0.03)
     assert all(m.true_range == 50.0 for m in out)
 
 
-def test_sensor_slant_geometry() -> None:
-    (m,) = _samples(SensorParams(sigma=0.0, geometry="slant"), 1, r=40.0)
+def test_sensor_slant_geometry_is_the_default() -> None:
+    assert SensorParams().geometry == "slant"  # what a radio measures
+    (m,) = _samples(SensorParams(sigma=0.0), 1, r=40.0)
     assert m.range == pytest.approx(math.hypot(40.0, 10.0))
+    (m,) = _samples(_plane(sigma=0.0), 1, r=40.0)
+    assert m.range == pytest.approx(40.0)
 
 
 def test_sensor_dropout_and_outliers() -> None:
-    out = _samples(SensorParams(sigma=0.1, dropout_probability=0.2, outlier_probability=0.1,
-                                outlier_size=30.0), 20000)
+    out = _samples(_plane(sigma=0.1, dropout_probability=0.2, outlier_probability=0.1,
+                          outlier_size=30.0), 20000)
     missing = sum(m is None for m in out) / len(out)
     assert missing == pytest.approx(0.2, abs=0.015)
     got = [m for m in out if m is not None]
@@ -160,7 +169,7 @@ def test_sensor_dropout_and_outliers() -> None:
 
 
 def test_sensor_min_max_range() -> None:
-    p = SensorParams(sigma=0.0, min_range=5.0, max_range=100.0)
+    p = _plane(sigma=0.0, min_range=5.0, max_range=100.0)
     assert _samples(p, 1, r=4.0) == [None]
     assert _samples(p, 1, r=101.0) == [None]
     assert _samples(p, 1, r=99.0)[0].range == pytest.approx(99.0)

@@ -32,7 +32,9 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # its noise (100 or 1 cm^2 for a 1 m sigma): replay them with a near-CV process noise and the
 # configured sigma. With the default q = 0.05 the EKF drifts off on both flights (14 m and
 # 100 m final error), which is the estimator's tuning, not the replay.
-RECORDING_ESTIMATOR = EstimatorConfig(q=0.001)
+# The two shared recordings' radio measured the *horizontal* range, with the vehicle at 15 m: the same
+# ranges as slant ones to a target at the vehicle's altitude (the take-off aside), known exactly.
+RECORDING_ESTIMATOR = EstimatorConfig(q=0.001, target_altitude=15.0, target_altitude_sigma=0.0)
 # Measured on these fixtures with RECORDING_ESTIMATOR (commit 4878c42, the hover reopen of the ring
 # bank): max error from t = 40 s on 1.4 m (ArduPilot) and 3.7 m (PX4); final 1.3 m and 0.8 m; above
 # 95 m in the first 3 s (the ring bank's start). The PX4 flight hovers before it is engaged and the
@@ -139,7 +141,7 @@ def _service_style_tlog(directory: Path, shift_north_m: float = 0.0) -> tuple[Pa
             m = mm.range_from_distance_sensor(msg, source, use_covariance=False)
             pos = poses.at(m.time_s)
             assert pos is not None
-            est = tracker.process(m, (pos.north, pos.east)).estimate
+            est = tracker.process(m, (pos.north, pos.east, pos.down)).estimate  # full NED, as the service
             assert est is not None
             if shift_north_m:
                 est = type(est)(est.time_s, (est.position[0] + shift_north_m, est.position[1]), est.velocity,
@@ -181,7 +183,9 @@ def test_replay_measures_a_difference_from_logged_estimates(tmp_path: Path) -> N
 # --- a tlog written by the service itself (rangeloc-mav demo, PX4 flavour) ---------------------
 
 SERVICE_TLOG = FIXTURES / "replay-service-px4-demo.tlog"
-DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0}}  # what the demo flew with
+# what the demo flew with; the stub sent horizontal ranges then, from 10 m (see RECORDING_ESTIMATOR)
+DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0},
+               "estimator": {"target_altitude": 10.0, "target_altitude_sigma": 0.0}}
 
 
 def test_replay_reads_the_services_own_records() -> None:

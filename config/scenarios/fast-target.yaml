@@ -2,7 +2,7 @@
 # the observer can no longer circle the target freely; 30 s.
 duration: 30
 dt: 0.1
-observer: {position: [20, 50], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 10}
+observer: {position: [20, 50], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 15}
 target: {position: [0, 0], speed: 12.0, heading: 0.54, motion: constant_velocity}
 sensor: {sigma: 1.0, rate: 10}
 estimator:

@@ -3,7 +3,7 @@
 # up to 8 m/s, straight again (turn_rate 0). 30 s. A larger q lets the filter follow.
 duration: 30
 dt: 0.1
-observer: {position: [20, 50], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 10}
+observer: {position: [20, 50], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 15}
 target:
   position: [0, 0]
   speed: 5.0

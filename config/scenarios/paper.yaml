@@ -10,7 +10,7 @@ duration: 20
 dt: 0.1
 observer: {position: [20, 50], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 10}
 target: {position: [0, 0], speed: 5.83, heading: 0.54, motion: constant_velocity}
-sensor: {sigma: 1.0, rate: 10, outlier_probability: 0.0, outlier_size: 0.0, dropout_probability: 0.0}
+sensor: {sigma: 1.0, rate: 10, outlier_probability: 0.0, outlier_size: 0.0, dropout_probability: 0.0, geometry: horizontal}
 estimator:
   q: 0.001
   sigma_r: 1.0

@@ -5,7 +5,7 @@
 # N(0, 2 m/s) per velocity axis; q = 0.01 m^2/s^3.
 duration: 60
 dt: 0.1
-observer: {position: [0, 0], heading: 0.0, speed: 8, max_speed: 8, max_turn_rate: 0.5, altitude: 10}
+observer: {position: [0, 0], heading: 0.0, speed: 8, max_speed: 8, max_turn_rate: 0.5, altitude: 15}
 target: {position: [60, 40], speed: 5.0, heading: 0.588, motion: constant_velocity}
 sensor: {sigma: 1.0, rate: 10, outlier_probability: 0.0, outlier_size: 0.0, dropout_probability: 0.0}
 estimator:

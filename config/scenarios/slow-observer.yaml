@@ -7,7 +7,7 @@
 # (Corollary 1); the band strategy keeps the range in [standoff_min, range_max].
 duration: 60
 dt: 0.1
-observer: {position: [-60, 50], heading: 0.0, speed: 8, max_speed: 8, max_turn_rate: 0.5, altitude: 10}
+observer: {position: [-60, 50], heading: 0.0, speed: 8, max_speed: 8, max_turn_rate: 0.5, altitude: 15}
 target: {position: [0, 0], speed: 3.0, heading: 0.1, motion: constant_velocity}
 sensor: {sigma: 1.0, rate: 10, outlier_probability: 0.0, outlier_size: 0.0, dropout_probability: 0.0}
 estimator:

@@ -2,7 +2,7 @@
 # observer; the paper's observer limits; 30 s. The estimator still assumes a constant-velocity target.
 duration: 30
 dt: 0.1
-observer: {position: [0, 0], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 10}
+observer: {position: [0, 0], heading: 0.0, speed: 20, max_speed: 20, max_turn_rate: 1.0, altitude: 15}
 target: {position: [45, 40], speed: 0.0, heading: 0.0, motion: constant_velocity}
 sensor: {sigma: 1.0, rate: 10}
 estimator:

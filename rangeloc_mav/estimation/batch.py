@@ -11,7 +11,8 @@ ranges, found by Gauss-Newton (Bar-Shalom, Li & Kirubarajan 2001, sec. 3.4; the 
 of the iterated EKF):
 
     (B1) p_k(x) = p + (t_k - t0) v                      x = [p, v] at t0 (CV, no process noise)
-    (B2) h_k(x) = |p_k(x) - o_k|,  J_k = dh_k/dx = [u_k^T, (t_k - t0) u_k^T],  u_k = (p_k - o_k)/h_k
+    (B2) h_k(x) = sqrt(|p_k(x) - o_k|^2 + height_k^2)   (range_model (R1): the slant range)
+         J_k = dh_k/dx = [u_k^T, (t_k - t0) u_k^T],  u_k = (p_k - o_k)/h_k
     (B3) cost(x) = (x - x0)^T P0^-1 (x - x0) + sum_k (z_k - h_k(x))^2 / sigma_k^2
     (B4) A = P0^-1 + sum_k J_k^T J_k / sigma_k^2          (Gauss-Newton Hessian / 2)
     (B5) b = P0^-1 (x0 - x) + sum_k J_k^T (z_k - h_k(x)) / sigma_k^2
@@ -30,6 +31,7 @@ import math
 import numpy as np
 
 from rangeloc_mav.estimation.ekf import predict_state
+from rangeloc_mav.estimation.range_model import Geometry, slant_ranges
 
 
 class StartBatch:
@@ -45,23 +47,24 @@ class StartBatch:
         self._info0 = np.linalg.inv(self.p0)  # P0^-1 of (B3)
         self.t0 = float(t0)
         self.xmap = self.x0.copy()  # the last solution, at t0: the next solve starts here
-        # one row per range: t - t0, observer north, observer east, z, 1/sigma^2 (grown by doubling)
-        self._data = np.empty((64, 5))
+        # one row per range: t - t0, observer north, observer east, z, 1/sigma^2, height (grown by doubling)
+        self._data = np.empty((64, 6))
         self._n = 0
 
     def __len__(self) -> int:
         return self._n
 
-    def add(self, time_s: float, z: float, sigma: float, observer: tuple[float, float]) -> None:
+    def add(self, time_s: float, z: float, sigma: float, observer: Geometry) -> None:
         if self._n == self._data.shape[0]:
             self._data = np.concatenate([self._data, np.empty_like(self._data)])
-        self._data[self._n] = (time_s - self.t0, observer[0], observer[1], z, 1.0 / (sigma * sigma))
+        self._data[self._n] = (time_s - self.t0, observer[0], observer[1], z, 1.0 / (sigma * sigma),
+                               observer[2])
         self._n += 1
 
     def _residuals(self, x: np.ndarray, dt: np.ndarray, o: np.ndarray, z: np.ndarray,
-                   w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+                   w: np.ndarray, height: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         d = x[:2] + dt[:, None] * x[2:] - o  # (B1) p_k - o_k
-        h = np.hypot(d[:, 0], d[:, 1])  # (B2)
+        h = slant_ranges(d[:, 0], d[:, 1], height)  # (B2)
         res = z - h
         dx0 = x - self.x0
         cost = float(dx0 @ self._info0 @ dx0 + (w * res * res).sum())  # (B3)
@@ -70,9 +73,9 @@ class StartBatch:
     def solve(self, q: float, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(x, P) at time_s by (B4)-(B7), or None when the geometry is degenerate."""
         data = self._data[: self._n]
-        dt, o, z, w = data[:, 0], data[:, 1:3], data[:, 3], data[:, 4]
+        dt, o, z, w, height = data[:, 0], data[:, 1:3], data[:, 3], data[:, 4], data[:, 5]
         x = self.xmap.copy()
-        cost, d, h, res = self._residuals(x, dt, o, z, w)
+        cost, d, h, res = self._residuals(x, dt, o, z, w, height)
         for _ in range(self.MAX_ITERATIONS):
             if (h < 1e-9).any():
                 return None
@@ -83,7 +86,7 @@ class StartBatch:
             step = np.linalg.solve(a, b)  # (B6)
             for _halving in range(4):
                 xn = x + step
-                cn, dn, hn, rn = self._residuals(xn, dt, o, z, w)
+                cn, dn, hn, rn = self._residuals(xn, dt, o, z, w, height)
                 if cn <= cost:
                     break
                 step = 0.5 * step

@@ -15,7 +15,8 @@ Equations (numbered for the comments below; CWNA model, Bar-Shalom, Li & Kirubar
     (2)  Q  = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]
     (3)  x- = F x
     (4)  P- = F P F^T + Q
-    (5)  h(x) = |p_obs - p_target|,   H = dh/dx = [(p_target - p_obs)^T / h, 0, 0]
+    (5)  h(x) = |p_obs - p_target| in 3-D,   H = dh/dx = [(p_target - p_obs)_horizontal^T / h, 0, 0]
+         (estimation/range_model.py (R1)-(R3): the observer's height above the target enters h)
     (6)  y  = z - h(x-)
     (7)  S  = H P- H^T + R,           R = sigma^2
     (8)  NIS = y^2 / S;  gate: NIS <= chi2_1^{-1}(gate_probability)
@@ -26,8 +27,9 @@ Equations (numbered for the comments below; CWNA model, Bar-Shalom, Li & Kirubar
 
 Optional second-order correction (`second_order=True`, the Gaussian second-order filter,
 Bar-Shalom et al. sec. 10.3.3, written out for the range): the range is curved across the line
-of sight, d2h/dp2 = t t^T / h with t the unit tangent, so with the tangential position variance
-v_t = t^T P- t
+of sight, d2h/dp2 = t t^T / h with t the unit tangent in the plane (range_model.second_order_terms,
+(R4), adds the radial curvature (height / h)^2 / h of a slant range), so with the tangential
+position variance v_t = t^T P- t
     (6')  y = z - (h(x-) + v_t / (2 h))
     (7')  S = H P- H^T + R + v_t^2 / (2 h^2)
 Both terms vanish once the position is known to well below the range (v_t << h^2) and the filter
@@ -43,6 +45,8 @@ from statistics import NormalDist
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+
+from rangeloc_mav.estimation.range_model import Geometry, second_order_terms, slant_range
 
 _LN_2PI = math.log(2.0 * math.pi)
 # Position variance below this (m^2) means the covariance collapsed: the filter would
@@ -132,37 +136,31 @@ class RangeEKF:
         kf.x_prior = kf.x
         kf.P_prior = kf.P
 
-    def innovation(self, z: float, sigma: float, observer: tuple[float, float]) -> tuple[float, float, float]:
+    def innovation(self, z: float, sigma: float, observer: Geometry) -> tuple[float, float, float]:
         """Eqs. (5)-(8) at the current (predicted) state: returns (y, S, NIS)."""
         x, p = self.kf.x, self.kf.P
         dn, de = x[0] - observer[0], x[1] - observer[1]
-        h = math.hypot(dn, de)  # (5)
+        h = slant_range(dn, de, observer[2])  # (5)
         if h < 1e-9:  # on top of the target hypothesis: H undefined; make the range useless
             return z - h, math.inf, 0.0
-        hn, he = dn / h, de / h
-        s = hn * hn * p[0, 0] + 2.0 * hn * he * p[0, 1] + he * he * p[1, 1] + sigma * sigma  # (7)
-        y = z - h  # (6)
-        if self.second_order:
-            vt = he * he * p[0, 0] - 2.0 * hn * he * p[0, 1] + hn * hn * p[1, 1]  # t^T P t, t = (-he, hn)
-            y -= 0.5 * vt / h  # (6')
-            s += 0.5 * (vt / h) ** 2  # (7')
+        y, s, _, _ = self._linearised(z, sigma * sigma, dn, de, observer[2], h, p)
         return y, s, y * y / s  # (8)
 
     def update(
-        self, z: float, sigma: float, observer: tuple[float, float], gate: float = math.inf
+        self, z: float, sigma: float, observer: Geometry, gate: float = math.inf
     ) -> tuple[bool, float, float]:
         """Eqs. (5)-(12), iterated (13)-(16) when `iterations` > 1, second-order (6')-(7') when
         `second_order`. Returns (accepted, NIS, log-likelihood) of the range at the predicted state;
         a gated range leaves x, P unchanged."""
         kf = self.kf
         x, p = kf.x, kf.P
-        on, oe = observer
+        on, oe, height = observer
         dn, de = x[0] - on, x[1] - oe
-        hr = math.hypot(dn, de)  # (5)
+        hr = slant_range(dn, de, height)  # (5)
         if hr < 1e-9:
             return False, math.inf, -math.inf
         r = sigma * sigma
-        y, s, _, _ = self._linearised(z, r, dn, de, hr, p)  # (6)-(7) or (6')-(7') at x-
+        y, s, _, _ = self._linearised(z, r, dn, de, height, hr, p)  # (6)-(7) or (6')-(7') at x-
         nis = y * y / s  # (8)
         loglik = -0.5 * (nis + _LN_2PI + math.log(s))  # (12)
         if not nis <= gate:  # also catches NaN
@@ -171,10 +169,10 @@ class RangeEKF:
         xi = x
         for _ in range(self.iterations):
             dn, de = xi[0] - on, xi[1] - oe
-            hi = math.hypot(dn, de)  # (13) h(x_i)
+            hi = slant_range(dn, de, height)  # (13) h(x_i)
             if hi < 1e-9:  # the iterate reached the observer: keep the last step
                 break
-            yi, si, hrow, ri = self._linearised(z, r, dn, de, hi, p)  # at x_i, with P-
+            yi, si, hrow, ri = self._linearised(z, r, dn, de, height, hi, p)  # at x_i, with P-
             yi -= float(hrow @ (x - xi))  # (14) y_i = z - h(x_i) - H_i (x- - x_i)
             pht = p @ hrow
             k = pht / si  # (9) K_i = P- H_i^T / S_i
@@ -196,16 +194,17 @@ class RangeEKF:
         return True, nis, loglik
 
     def _linearised(
-        self, z: float, r: float, dn: float, de: float, h: float, p: np.ndarray
+        self, z: float, r: float, dn: float, de: float, height: float, h: float, p: np.ndarray
     ) -> tuple[float, float, np.ndarray, float]:
-        """(y, S, H, R_eff) of Eqs. (5)-(7) (or (6')-(7')) linearised at a point dn, de from the observer."""
+        """(y, S, H, R_eff) of Eqs. (5)-(7) (or (6')-(7')) linearised at a point dn, de from the observer
+        (horizontally) and `height` below it, at slant range h."""
         hn, he = dn / h, de / h
         hrow = np.array([hn, he, 0.0, 0.0])  # H, (5)
         y = z - h  # (6)
         if self.second_order:
-            vt = he * he * p[0, 0] - 2.0 * hn * he * p[0, 1] + hn * hn * p[1, 1]  # t^T P t, t = (-he, hn)
-            y -= 0.5 * vt / h  # (6') bias 1/2 tr(Hess P)
-            r += 0.5 * (vt / h) ** 2  # (7') 1/2 tr(Hess P Hess P), added like noise
+            bias, var = second_order_terms(dn, de, height, p)
+            y -= bias  # (6') bias 1/2 tr(Hess P)
+            r += var  # (7') 1/2 tr(Hess P Hess P), added like noise
         s = hn * hn * p[0, 0] + 2.0 * hn * he * p[0, 1] + he * he * p[1, 1] + r  # (7)
         return y, s, hrow, r
 

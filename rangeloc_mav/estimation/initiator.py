@@ -5,7 +5,8 @@
 `ring`: one range says only "the target is somewhere on this circle". A range-parameterised
 bank (cf. MATLAB's initapekf, which does the same along the range for bearings-only) puts
 `ring_hypotheses` EKFs evenly around the circle, each with a radial 1-sigma of the range noise
-and a tangential 1-sigma of `ring_spacing_sigma` x the arc spacing, so that together they cover
+(of the horizontal radius a slant range implies, range_model.ring_radius (R5), from a height
+above the target) and a tangential 1-sigma of `ring_spacing_sigma` x the arc spacing, so that together they cover
 the ring; velocity is unknown (0 +- ring_velocity_sigma). Each range updates every hypothesis and
 multiplies its weight by the measurement likelihood (log weights, normalised every step).
 Hypotheses below `ring_prune_weight` are dropped.
@@ -30,6 +31,7 @@ import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig, InitConfig
 from rangeloc_mav.estimation.ekf import _LN_2PI, RangeEKF, _health, process_noise, transition
+from rangeloc_mav.estimation.range_model import Geometry, ring_radius, slant_ranges
 
 _EYE4 = np.eye(4)
 
@@ -115,11 +117,12 @@ class RingBank:
 
     def __init__(
         self, config: EstimatorConfig, range_m: float, sigma: float, time_s: float,
-        observer: tuple[float, float],
+        observer: Geometry,
     ) -> None:
         init = config.init
         n = init.ring_hypotheses
-        sigma_t = init.ring_spacing_sigma * 2.0 * math.pi * range_m / n  # tangential, m
+        radius, sigma_radial = ring_radius(range_m, sigma, observer[2])  # (R5): horizontal
+        sigma_t = init.ring_spacing_sigma * 2.0 * math.pi * radius / n  # tangential, m
         sigma_v = init.ring_velocity_sigma
         x = np.zeros((n, 4))
         p = np.zeros((n, 4, 4))
@@ -127,8 +130,8 @@ class RingBank:
             th = 2.0 * math.pi * i / n
             u = np.array([math.cos(th), math.sin(th)])  # observer -> hypothesis
             t = np.array([-u[1], u[0]])
-            p[i, :2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
-            x[i, :2] = observer[0] + range_m * u[0], observer[1] + range_m * u[1]
+            p[i, :2, :2] = sigma_radial**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
+            x[i, :2] = observer[0] + radius * u[0], observer[1] + radius * u[1]
         p[:, 2, 2] = p[:, 3, 3] = sigma_v**2
         self.x = x
         self.P = p
@@ -139,8 +142,8 @@ class RingBank:
         self._second_order = config.second_order
         self.logw = np.full(n, -math.log(n))
         self.time_s = float(time_s)
-        self.path = PathSpread(observer)
-        self.path.add(observer)
+        self.path = PathSpread((observer[0], observer[1]))
+        self.path.add((observer[0], observer[1]))
         self.origin = (float(observer[0]), float(observer[1]))
         self.t0 = float(time_s)
         self._n0 = n
@@ -161,7 +164,7 @@ class RingBank:
     # ... and a bank that has run on a hover this long (s) is started again when the observer moves
     HOVER_RESTART_S = 1.0
 
-    def reopen(self, observer: tuple[float, float]) -> None:
+    def reopen(self, observer: Geometry) -> None:
         """Give every hypothesis back the tangential position and the velocity uncertainty of a
         fresh ring (about the current observer; states, weights and the radial information kept):
             P_pos += sigma_t^2 t t^T,  P_vel += ring_velocity_sigma^2 I
@@ -175,7 +178,7 @@ class RingBank:
         self.P[:, 3, 3] += self._velocity_sigma**2
         self._health = None
 
-    def left_hover(self, observer: tuple[float, float]) -> bool:
+    def left_hover(self, observer: Geometry) -> bool:
         """True once, on the first range from HOVER_RADIUS_M or more away from the point the bank
         started from, if the bank has run HOVER_RESTART_S or longer before it: the tracker then
         reopens the bank (reopen) and processes this range.
@@ -213,13 +216,13 @@ class RingBank:
         return x, p
 
     def _linearised(
-        self, z: float, sigma: float, observer: tuple[float, float]
+        self, z: float, sigma: float, observer: Geometry
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Eqs. (5)-(8) at every hypothesis' current state: (h, H_n, H_e, S, y, NIS); NaN/inf where
         h = 0 (the caller masks those)."""
         x, p = self.x, self.P
         dn, de = x[:, 0] - observer[0], x[:, 1] - observer[1]
-        h = np.hypot(dn, de)  # (5)
+        h = slant_ranges(dn, de, observer[2])  # (5)
         r = sigma * sigma
         with np.errstate(divide="ignore", invalid="ignore"):
             hn, he = dn / h, de / h
@@ -229,7 +232,7 @@ class RingBank:
         return h, hn, he, s, y, nis
 
     def _update(
-        self, z: float, sigma: float, observer: tuple[float, float],
+        self, z: float, sigma: float, observer: Geometry,
         lin: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     ) -> tuple[np.ndarray, np.ndarray]:
         """Eqs. (9)-(12) (and (13)-(16) when iterated) on every hypothesis, ungated, in place, from
@@ -271,7 +274,7 @@ class RingBank:
         return nis, loglik
 
     def _iterate(
-        self, z: float, r: float, sigma: float, observer: tuple[float, float], x: np.ndarray,
+        self, z: float, r: float, sigma: float, observer: Geometry, x: np.ndarray,
         p: np.ndarray, xi: np.ndarray, k: np.ndarray, hrow: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Passes 2.. of RangeEKF.update's Gauss-Newton (13)-(15), from the first pass's x_1, K, H:
@@ -284,7 +287,7 @@ class RingBank:
             if not active.any():
                 break
             dn, de = xi[:, 0] - observer[0], xi[:, 1] - observer[1]
-            hi = np.hypot(dn, de)  # (13) h(x_i)
+            hi = slant_ranges(dn, de, observer[2])  # (13) h(x_i)
             active &= hi >= 1e-9
             a = np.flatnonzero(active)
             if a.size == 0:
@@ -303,7 +306,7 @@ class RingBank:
         return xi, k, hrow
 
     def process(
-        self, z: float, sigma: float, observer: tuple[float, float], time_s: float, gate: float
+        self, z: float, sigma: float, observer: Geometry, time_s: float, gate: float
     ) -> tuple[bool, float]:
         """Predict all hypotheses to time_s and, unless every one gates the range out, update and
         reweight them. Returns (accepted, smallest NIS)."""
@@ -321,7 +324,7 @@ class RingBank:
             # no hypothesis explains it: an outlier (or a bank that is wrong, which the tracker's
             # consecutive-rejection rule handles); the weights are left alone
             return False, best_nis
-        self.path.add(observer)
+        self.path.add((observer[0], observer[1]))
         _nis, loglik = self._update(z, sigma, observer, lin)
         logw = self.logw + loglik
         logw -= logw.max()

@@ -47,6 +47,7 @@ from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.initiator import RingBank, prior_filter
 from rangeloc_mav.estimation.measurements import RangeMeasurement, Rejection, check_range
+from rangeloc_mav.estimation.range_model import Geometry, geometry, range_sigma, slant_range
 
 log = logging.getLogger(__name__)
 
@@ -178,17 +179,23 @@ class TargetTracker:
 
     # --- the step -----------------------------------------------------------------------------
 
-    def process(self, m: RangeMeasurement, observer_position: tuple[float, float]) -> TrackerUpdate:
-        """One range, with the observer's position at m.time_s (local NED north, east, m)."""
+    def process(self, m: RangeMeasurement, observer_position: tuple[float, float, float]) -> TrackerUpdate:
+        """One range, with the observer's position at m.time_s (local NED north, east, down, m).
+
+        The range is the slant distance to a target at `target_altitude` (range_model.py); its noise
+        gets the target altitude's uncertainty folded in, (R3). With `range_geometry: horizontal`
+        the observer's down is ignored: the range is the distance in the plane."""
         cfg = self.config
         reason = check_range(m, cfg.min_range, cfg.max_range)
-        on, oe = observer_position
-        if reason is None and not (math.isfinite(on) and math.isfinite(oe)):
+        if reason is None and not all(math.isfinite(c) for c in observer_position):
             reason = "observer position not finite"
         if reason is not None:
             return self._reject(Rejection(m.time_s, reason, m.range_m), count_toward_reinit=False)
-        obs = (float(observer_position[0]), float(observer_position[1]))
-        sigma = cfg.sigma_r if m.sigma_m is None else m.sigma_m
+        obs = geometry(observer_position, -cfg.target_altitude)
+        if cfg.range_geometry == "horizontal":  # ranges in the target's plane (the paper, a simulation)
+            obs = (obs[0], obs[1], 0.0)
+        sigma = range_sigma(cfg.sigma_r if m.sigma_m is None else m.sigma_m, m.range_m, obs[2],
+                            cfg.target_altitude_sigma)
 
         t = self.time_s
         if t is None:
@@ -305,7 +312,7 @@ class TargetTracker:
         self._nis_t.clear()
         self._batch = None
 
-    def _inflate(self, m: RangeMeasurement, obs: tuple[float, float], sigma: float) -> TrackerUpdate:
+    def _inflate(self, m: RangeMeasurement, obs: Geometry, sigma: float) -> TrackerUpdate:
         """A run of rejections from a single EKF: the target manoeuvred, or the sensor sends a burst
         of outliers, or the filter is wrong. Keep the state (it was right a moment ago; a ring
         restart throws that away) and widen the covariance so that the current range fits:
@@ -332,7 +339,7 @@ class TargetTracker:
         self._shadow = ekf.copy() if self.config.inflate_revert > 0 else None
         self._shadow_run = 0
         x, p = ekf.x, ekf.P
-        d = abs(m.range_m - math.hypot(x[0] - obs[0], x[1] - obs[1]))
+        d = abs(m.range_m - slant_range(x[0] - obs[0], x[1] - obs[1], obs[2]))
         sv = self.config.init.velocity_sigma
         ekf.kf.P = p + np.diag([d * d, d * d, sv * sv, sv * sv])
         ok, _nis, _ = ekf.update(m.range_m, sigma, obs)  # ungated: the covariance was sized for it
@@ -341,7 +348,7 @@ class TargetTracker:
         self.accepted += 1
         return TrackerUpdate(True, None, self._estimate(None), True)
 
-    def _shadow_accepts(self, m: RangeMeasurement, sigma: float, obs: tuple[float, float]) -> bool:
+    def _shadow_accepts(self, m: RangeMeasurement, sigma: float, obs: Geometry) -> bool:
         """Run the pre-inflation state on this range (gated); True once it has accepted
         `inflate_revert` ranges in a row: the run of rejections was a transient (an outlier burst)
         and the old track is right again. Dropped `inflate_hold` s after the inflation."""
@@ -370,7 +377,7 @@ class TargetTracker:
         self.accepted += 1
         return TrackerUpdate(True, None, self._estimate(None), True)
 
-    def _refine(self, m: RangeMeasurement, sigma: float, obs: tuple[float, float]) -> None:
+    def _refine(self, m: RangeMeasurement, sigma: float, obs: Geometry) -> None:
         """Within the start window: replace the EKF's (x, P) by the batch MAP over the prior and
         every accepted range (estimation/batch.py); after it, drop the batch for good."""
         batch, ekf = self._batch, self._ekf
@@ -393,7 +400,7 @@ class TargetTracker:
         return TrackerUpdate(False, rejection, self._estimate(None), False)
 
     def _start(
-        self, m: RangeMeasurement, obs: tuple[float, float], sigma: float, mode: str,
+        self, m: RangeMeasurement, obs: Geometry, sigma: float, mode: str,
         reinit_reason: str | None,
     ) -> TrackerUpdate:
         """(Re)start from measurement m: a ring bank around it, or the prior updated with it."""

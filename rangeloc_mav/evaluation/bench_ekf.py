@@ -37,7 +37,7 @@ def bench_range_ekf(repeats: int = REPEATS, steps: int = STEPS) -> float:
     """Median over repeats of the mean us per RangeEKF predict + gate + update."""
     t, obs, z = _scenario(steps)
     gate = chi2_1_quantile(0.9999)
-    observers = [(float(a), float(b)) for a, b in obs]
+    observers = [(float(a), float(b), 0.0) for a, b in obs]
     zs = [float(v) for v in z]
     runs = []
     for _ in range(repeats):

@@ -70,8 +70,10 @@ def estimator_config(scenario: Scenario, world: World | None = None) -> Estimato
     For `init.mode: prior` with a world, the prior is drawn per run from the world's seeded rng:
     position = truth + N(0, position_sigma) per axis, velocity = truth + N(0, velocity_sigma),
     so P0 (built by the tracker from the same sigmas) matches the draw.
+    `range_geometry` is the simulated sensor's (the user knows which sensor they fly) unless the
+    section sets it; the target's altitude only ever comes from the section.
     """
-    data = dict(scenario.estimator)
+    data = {"range_geometry": scenario.sensor.geometry, **scenario.estimator}
     base = from_mapping(EstimatorConfig, data, "estimator")  # validate before drawing
     if world is None or base.init.mode != "prior":
         return base
@@ -127,7 +129,8 @@ class RunRecord:
     covariance (n, 4, 4) after the step's update (NaN before the first estimate), observer (n, 2),
     observer_velocity (n, 2), heading (n,) the heading flown after step k (commanded or kept),
     commanded (n,) bool, decision_j (n,) the strategy's J (NaN without a command), range_m (n,)
-    measured (NaN on dropout), true_range_m (n,). `problems` holds (GuidanceProblem,
+    measured (NaN on dropout), true_range_m (n,), height_m (n,) the observer's true height above the
+    target as the sensor sees it (0 for a horizontal range). `problems` holds (GuidanceProblem,
     HeadingDecision) per command when the run was asked to record them.
     """
 
@@ -142,6 +145,7 @@ class RunRecord:
     decision_j: np.ndarray
     range_m: np.ndarray
     true_range_m: np.ndarray
+    height_m: np.ndarray
     initial_heading: float
     dt: float
     sigma_r: float
@@ -169,6 +173,14 @@ class RunRecord:
     @property
     def measured(self) -> np.ndarray:
         return np.isfinite(self.range_m)
+
+    def line_of_sight(self) -> np.ndarray:
+        """True observer-minus-target per step, (n, 2) for horizontal ranges, (n, 3) with the height
+        for slant ones (what information.FisherAccumulator and pcrlb_series take)."""
+        rel = self.observer - self.target[:, :2]
+        if not self.height_m.any():
+            return rel
+        return np.column_stack([rel, self.height_m])
 
 
 def _recording(
@@ -219,7 +231,8 @@ def run_closed_loop(
     observer, observer_vel = np.empty((n, 2)), np.empty((n, 2))
     heading, decision_j = np.empty(n), np.full(n, np.nan)
     commanded = np.zeros(n, dtype=bool)
-    range_m, true_range = np.full(n, np.nan), np.empty(n)
+    range_m, true_range, height = np.full(n, np.nan), np.empty(n), np.zeros(n)
+    slant = scenario.sensor.geometry == "slant"
 
     obs, tgt = world.observer, world.target
     initial_heading = obs.course
@@ -235,10 +248,12 @@ def run_closed_loop(
         observer[k] = (obs.north, obs.east)
         observer_vel[k] = (obs.vn, obs.ve)
         true_range[k] = world.true_range()
+        if slant:
+            height[k] = tgt.down - obs.down
         reading = world.measure(t)
         if reading is not None:
             range_m[k] = reading.range
-            own = OwnState(t, (obs.north, obs.east), (obs.vn, obs.ve), obs.course)
+            own = OwnState(t, (obs.north, obs.east), (obs.vn, obs.ve), obs.course, obs.down)
             res = loc.step(RangeMeasurement(t, reading.range), own)
             est = res.update.estimate
             if est is not None:
@@ -261,7 +276,7 @@ def run_closed_loop(
     return RunRecord(
         time_s=time_s, target=target, estimate=estimate, covariance=covariance, observer=observer,
         observer_velocity=observer_vel, heading=heading, commanded=commanded, decision_j=decision_j,
-        range_m=range_m, true_range_m=true_range, initial_heading=initial_heading, dt=dt,
+        range_m=range_m, true_range_m=true_range, height_m=height, initial_heading=initial_heading, dt=dt,
         sigma_r=ecfg.sigma_r, p0=prior_covariance(ecfg), q=ecfg.q, bound_q=bound_q, bound_kind=bound_kind,
         reinitialisations=loc.tracker.reinitialisations, rejected=loc.tracker.rejected,
         problems=problems,
@@ -305,7 +320,7 @@ def det_fim_series(rec: RunRecord) -> np.ndarray:
 
     acc = FisherAccumulator()
     out = np.empty(len(rec.time_s))
-    rel = rec.observer - rec.target[:, :2]
+    rel = rec.line_of_sight()
     for k in range(len(rec.time_s)):
         if rec.measured[k]:
             acc.add(rel[k], rec.sigma_r)
@@ -330,7 +345,7 @@ def pcrlb_m(rec: RunRecord, q: float | None = None) -> np.ndarray:
     idx = np.flatnonzero(m)
     t = rec.time_s[idx]
     dts = np.diff(t, prepend=0.0)  # P0 refers to t = 0
-    rel = rec.observer[idx] - rec.target[idx, :2]
+    rel = rec.line_of_sight()[idx]
     bound = pcrlb_series(rel, dts, rec.p0, rec.bound_q if q is None else q, rec.sigma_r)
     # forward fill: step k gets the bound after the last range at or before k
     pos = np.searchsorted(idx, np.arange(len(rec.time_s)), side="right") - 1

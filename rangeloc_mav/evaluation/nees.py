@@ -84,7 +84,7 @@ class TrackerFilter:
     def step(self, t: float, z: float | None, observer: tuple[float, float], truth: np.ndarray,
              ) -> tuple[np.ndarray, np.ndarray]:
         tr = self.tracker
-        e = tr.estimate_at(t) if z is None else tr.process(RangeMeasurement(t, z), observer).estimate
+        e = tr.estimate_at(t) if z is None else tr.process(RangeMeasurement(t, z), (*observer, 0.0)).estimate
         assert e is not None  # a prior start has an estimate from the first call
         return np.array([*e.position, *e.velocity]), e.covariance
 
@@ -100,7 +100,7 @@ class BareEKF:
              ) -> tuple[np.ndarray, np.ndarray]:
         self.ekf.predict(t)
         if z is not None:
-            self.ekf.update(z, SIGMA_R, observer)
+            self.ekf.update(z, SIGMA_R, (*observer, 0.0))  # in the plane: height 0
         return self.ekf.x, self.ekf.P
 
 

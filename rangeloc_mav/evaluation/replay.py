@@ -4,13 +4,21 @@ The stream the service saw is rebuilt from the received records (links 0 and 1),
 order: the MessageFilter picks the configured range source's DISTANCE_SENSOR (never the
 vehicle's own downward rangefinder) and the autopilot's LOCAL_POSITION_NED; each range is
 paired with the position interpolated to its own time_boot_ms by a PoseHistory holding what
-had arrived by then, as the service does. A TargetTracker runs over that stream.
+had arrived by then, as the service does. A TargetTracker runs over that stream; each range goes
+to it with the observer's full NED position (north, east, down), for the slant-range model.
 
 The result is compared with the service's own logged estimates (RL_EST records, link 2) when
-the tlog has them, and with a truth file when one is given: the fixtures' CSV (t, vn, ve, tn, te,
-mode; t = seconds since the first ranging DISTANCE_SENSOR) or the SITL stub's `--truth` file (CSV
-or JSON lines: t, north, east, ..., target_north, target_east; t = the stub's vehicle time since
-its start, which is the autopilot boot clock of the tlog, time_boot_ms / 1000).
+the tlog has them, and with a truth file when one is given:
+- the fixtures' CSV: t, vn, ve, tn, te, mode, with t = seconds since the first ranging
+  DISTANCE_SENSOR, which is how it is aligned to the tlog;
+- the same with two more columns, tb = the vehicle's boot time of the row (s, the time_boot_ms of
+  the LOCAL_POSITION_NED it came from) and vd = the vehicle's down position (m): aligned by tb,
+  the tlog's boot clock, and t is then whatever the file counts from (the slant recordings: the
+  moment the target set off, after ranges began);
+- the SITL stub's `--truth` file (CSV or JSON lines: t, north, east, ..., target_north,
+  target_east; t = the stub's vehicle time since its start, which is the autopilot boot clock of
+  the tlog, time_boot_ms / 1000).
+Errors vs truth are horizontal (the estimate's north, east vs tn, te).
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import csv
+import itertools
 import json
 import math
 import os
@@ -66,6 +75,14 @@ class ReplayStep:
     accepted: bool
     estimate: Estimate | None  # the replayed tracker's estimate after this range
     prior: Estimate | None  # its estimate predicted to time_s before this range (residuals)
+    observer_down: float | None = None  # interpolated down (m, NED), None: no position then
+
+    @property
+    def observer_ned(self) -> tuple[float, float, float] | None:
+        """The observer position the tracker was given: (north, east, down), m."""
+        if self.observer is None or self.observer_down is None:
+            return None
+        return (self.observer[0], self.observer[1], self.observer_down)
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,20 +98,29 @@ class Setpoint:
 
 @dataclass(frozen=True, slots=True)
 class TruthSample:
-    t: float  # s since the first ranging DISTANCE_SENSOR; the autopilot's boot clock when boot_clock
+    # the file's own t: s since the first ranging DISTANCE_SENSOR (the fixtures' CSV without tb),
+    # the file's own origin (with tb), the autopilot's boot clock (boot_clock)
+    t: float
     vehicle: tuple[float, float]
     target: tuple[float, float]
     mode: int
     boot_clock: bool = False  # t is time_boot_ms / 1000 (the SITL stub's truth file)
+    boot_time: float | None = None  # tb: the row's vehicle boot time (s); aligns the row when given
+    vehicle_down: float | None = None  # vd: the vehicle's down position (m, NED)
 
 
 @dataclass
 class TruthComparison:
     """Replayed estimate vs truth at each replayed range."""
 
-    times_s: list[float]  # s since the first ranging DISTANCE_SENSOR
-    errors_m: list[float]
-    observer_mismatch_max_m: float  # |interpolated observer - truth vehicle|: checks the time alignment
+    # the time axis of the summary: the truth file's t (the fixtures' CSV, with or without tb; without
+    # tb that is s since the first ranging DISTANCE_SENSOR), s since the first ranging
+    # DISTANCE_SENSOR for the stub's boot-clock truth
+    times_s: list[float]
+    errors_m: list[float]  # horizontal |estimate - truth target|, m
+    # |interpolated observer - truth vehicle|: checks the time alignment; 3-D when the truth has vd
+    observer_mismatch_max_m: float
+    truth_times_s: list[float] = field(default_factory=list)  # the truth file's own t at each error
 
     @property
     def final_error_m(self) -> float:
@@ -193,6 +219,9 @@ class ReplayReport:
                 "tail_max_error_m": _finite_or_none(tr.tail_max_error_m),
                 "settled_below_5m_at_s": tr.settled_below(5.0),
                 "observer_mismatch_max_m": _finite_or_none(tr.observer_mismatch_max_m),
+                # per replayed estimate: the truth file's own t (s) and the horizontal error (m)
+                "time_s": [_finite_or_none(t) for t in tr.truth_times_s],
+                "error_m": [_finite_or_none(e) for e in tr.errors_m],
             }
         return out
 
@@ -224,8 +253,14 @@ def _stub_truth(rows: Any, path: str | os.PathLike[str], first_line: int) -> lis
     return out
 
 
+def _optional(row: dict[str, str], column: str, present: bool) -> float | None:
+    """A column the layout may have: its value as a float (ValueError if it is not one), or None."""
+    return float(row[column]) if present else None
+
+
 def load_truth(path: str | os.PathLike[str]) -> list[TruthSample]:
-    """A truth file: the fixtures' CSV (t since the first range) or the SITL stub's `--truth` file
+    """A truth file: the fixtures' CSV (t, vn, ve, tn, te, mode; t since the first range; optionally
+    tb, the row's boot time, and vd, the vehicle's down position) or the SITL stub's `--truth` file
     (CSV or JSON lines, t on the autopilot boot clock); ValueError names the file and the line."""
     with open(path, newline="") as f:
         head = f.read(1 << 12).lstrip()
@@ -244,9 +279,11 @@ def load_truth(path: str | os.PathLike[str]) -> list[TruthSample]:
         reader = csv.DictReader(f)
         if set(reader.fieldnames or ()) >= _STUB_TRUTH:
             return _stub_truth(reader, path, 2)
-        missing = {"t", "tn", "te"} - set(reader.fieldnames or ())
+        columns = set(reader.fieldnames or ())
+        missing = {"t", "tn", "te"} - columns
         if missing:
             raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
+        has_tb, has_vd = "tb" in columns, "vd" in columns
         for line, row in enumerate(reader, start=2):
             try:
                 rows.append(TruthSample(
@@ -254,48 +291,83 @@ def load_truth(path: str | os.PathLike[str]) -> list[TruthSample]:
                     (float(row.get("vn") or "nan"), float(row.get("ve") or "nan")),
                     (float(row["tn"]), float(row["te"])),
                     int(float(row.get("mode") or -1)),
+                    boot_time=_optional(row, "tb", has_tb),
+                    vehicle_down=_optional(row, "vd", has_vd),
                 ))
             except (TypeError, ValueError):
                 raise ValueError(f"{path}:{line}: not a number in {row}") from None
     rows.sort(key=lambda r: r.t)
+    if has_tb:
+        for a, b in itertools.pairwise(rows):
+            assert a.boot_time is not None and b.boot_time is not None
+            if not (math.isfinite(b.boot_time) and b.boot_time >= a.boot_time):
+                raise ValueError(f"{path}: tb does not increase with t (t={a.t:g} s tb={a.boot_time:g} s, "
+                                 f"t={b.t:g} s tb={b.boot_time:g} s): the rows cannot be aligned by it")
     return rows
 
 
-def _interp(rows: list[TruthSample], times: list[float], t: float, attr: str) -> tuple[float, float] | None:
-    """Linear interpolation of rows' attr at t; None outside the rows."""
+def _interp(rows: list[TruthSample], times: list[float], t: float, attr: str) -> tuple[float, ...] | None:
+    """Linear interpolation of rows' attr (a tuple, or a float given as a 1-tuple) at t, with times
+    the rows' time axis (sorted); None outside the rows."""
     if not rows or t < times[0] or t > times[-1]:
         return None
+
+    def value(r: TruthSample) -> tuple[float, ...]:
+        v = getattr(r, attr)
+        return tuple(v) if isinstance(v, tuple) else (math.nan if v is None else float(v),)
+
     i = bisect.bisect_right(times, t)
     if i >= len(rows):
-        return getattr(rows[-1], attr)
-    a, b = rows[i - 1], rows[i]
-    pa, pb = getattr(a, attr), getattr(b, attr)
-    w = 0.0 if b.t == a.t else (t - a.t) / (b.t - a.t)
-    return (pa[0] + w * (pb[0] - pa[0]), pa[1] + w * (pb[1] - pa[1]))
+        return value(rows[-1])
+    ta, tb = times[i - 1], times[i]
+    pa, pb = value(rows[i - 1]), value(rows[i])
+    w = 0.0 if tb == ta else (t - ta) / (tb - ta)
+    return tuple(a + w * (b - a) for a, b in zip(pa, pb, strict=True))
 
 
 def compare_truth(
     steps: list[ReplayStep], first_range_time_s: float, rows: list[TruthSample]
 ) -> TruthComparison:
-    times = [r.t for r in rows]
-    # the rows' clock: the fixtures' t counts from the first range, the stub's is the boot clock
-    origin = 0.0 if rows and rows[0].boot_clock else first_range_time_s
+    """Each replayed estimate vs the truth at its range's time.
+
+    The rows' clock: with tb, the boot clock of each row (the tlog's); the stub's t is the boot
+    clock; otherwise (the fixtures' CSV) t counts from the first ranging DISTANCE_SENSOR."""
+    by_boot_time = bool(rows) and all(r.boot_time is not None for r in rows)
+    stub = bool(rows) and rows[0].boot_clock
+    if by_boot_time:
+        times = [r.boot_time for r in rows if r.boot_time is not None]  # all rows have one
+        origin = 0.0
+    else:
+        times = [r.t for r in rows]
+        origin = 0.0 if stub else first_range_time_s
+    has_down = bool(rows) and all(r.vehicle_down is not None for r in rows)
     ts: list[float] = []
+    truth_ts: list[float] = []
     errs: list[float] = []
     mismatch = 0.0
     for s in steps:
         if s.estimate is None:
             continue
-        target = _interp(rows, times, s.time_s - origin, "target")
+        at = s.time_s - origin
+        target = _interp(rows, times, at, "target")
         if target is None:
             continue
-        t = s.time_s - first_range_time_s
-        ts.append(t)
-        errs.append(math.dist(s.estimate.position, target))
-        vehicle = _interp(rows, times, s.time_s - origin, "vehicle")
-        if vehicle is not None and s.observer is not None and all(map(math.isfinite, vehicle)):
-            mismatch = max(mismatch, math.dist(vehicle, s.observer))
-    return TruthComparison(ts, errs, mismatch)
+        truth_t = _interp(rows, times, at, "t")
+        assert truth_t is not None
+        truth_ts.append(truth_t[0])
+        ts.append(s.time_s - first_range_time_s if stub else truth_t[0])
+        est = s.estimate.position
+        errs.append(math.hypot(est[0] - target[0], est[1] - target[1]))
+        vehicle = _interp(rows, times, at, "vehicle")
+        if vehicle is None or s.observer is None or not all(map(math.isfinite, vehicle)):
+            continue
+        down = _interp(rows, times, at, "vehicle_down") if has_down else None
+        if down is not None and s.observer_down is not None and math.isfinite(down[0]):
+            gap = math.dist((*vehicle, down[0]), (*s.observer, s.observer_down))
+        else:
+            gap = math.dist(vehicle, s.observer)
+        mismatch = max(mismatch, gap)
+    return TruthComparison(ts, errs, mismatch, truth_ts)
 
 
 # --- the replay -------------------------------------------------------------------------------
@@ -456,8 +528,10 @@ def _step(tracker: TargetTracker, history: PoseHistory, m: RangeMeasurement, rej
         reject(NO_POSITION)
         return ReplayStep(m.time_s, m.range_m, sigma, None, False, tracker.estimate(), None)
     prior = tracker.estimate_at(m.time_s)
-    upd = tracker.process(m, (pos.north, pos.east))
-    return ReplayStep(m.time_s, m.range_m, sigma, (pos.north, pos.east), upd.accepted, upd.estimate, prior)
+    # the full NED position at the range's time: the tracker models the slant range
+    upd = tracker.process(m, (pos.north, pos.east, pos.down))
+    return ReplayStep(m.time_s, m.range_m, sigma, (pos.north, pos.east), upd.accepted, upd.estimate, prior,
+                      observer_down=pos.down)
 
 
 # --- the command ------------------------------------------------------------------------------
@@ -510,7 +584,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a config key, e.g. estimator.q=0.001 (YAML value; repeatable)")
     parser.add_argument("--truth", metavar="FILE",
                         help="truth to report the error against: the fixtures' CSV (t, vn, ve, tn, te, "
-                             "mode) or the SITL stub's --truth file (CSV or JSON lines)")
+                             "mode, optionally tb = boot time s to align by, vd = vehicle down m) or "
+                             "the SITL stub's --truth file (CSV or JSON lines)")
     parser.add_argument("--ignore-covariance", action="store_true",
                         help="ignore DISTANCE_SENSOR.covariance and use estimator.sigma_r (the shared "
                              "recordings' radio fills it with something that is not its noise)")

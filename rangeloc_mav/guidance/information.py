@@ -13,6 +13,9 @@ Equations (paper numbers where the paper has them):
   (P2) F = [[I, dt I], [0, I]],  Q = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]   (per axis)
   (P3) H = [u^T, 0, 0] (sign irrelevant), R = sigma_r^2, both on the *true* trajectory
   (P4) bound = sqrt(trace of the position block of Jinf^{-1})  (m; floor under any unbiased RMSE)
+A slant range (estimation/range_model.py): `rel_pos` may carry a third component, the height
+between observer and target; u_i is then the horizontal part of the 3-D unit line of sight,
+(dn, de) / sqrt(dn^2 + de^2 + height^2), with |u_i|^2 = (r_h / r)^2 of the planar information.
 """
 
 from __future__ import annotations
@@ -26,10 +29,13 @@ Vec2 = tuple[float, float] | Sequence[float] | np.ndarray
 
 
 def _unit_los(rel_pos: Vec2) -> tuple[float, float]:
+    """The horizontal part of the unit line of sight (the 3-D one when rel_pos has a height)."""
     x, y = float(rel_pos[0]), float(rel_pos[1])
     r = math.hypot(x, y)
+    if len(rel_pos) == 3:
+        r = math.hypot(r, float(rel_pos[2]))
     if not math.isfinite(r):
-        raise ValueError(f"rel_pos must be finite, got {(x, y)!r}")
+        raise ValueError(f"rel_pos must be finite, got {tuple(rel_pos)!r}")
     if r == 0.0:
         raise ValueError("rel_pos is zero: the range to the target must be > 0")
     return x / r, y / r
@@ -168,7 +174,8 @@ def pcrlb_series(
 ) -> np.ndarray:
     """Position RMSE bound (m) after each of N measurements, shape (N,).
 
-    rel_positions (N, 2): true observer-minus-target positions at the measurements.
+    rel_positions (N, 2): true observer-minus-target positions at the measurements; (N, 3) with
+    the height between them as the third column for slant ranges.
     dts (N,) or scalar: time from the previous measurement (for the first one: from P0's time;
     0 adds the first range at P0's time). Same recursion as PosteriorCRLB, run in covariance
     form: by the matrix-inversion lemma (P1) is a Kalman update with the true H, so one scalar
@@ -176,8 +183,8 @@ def pcrlb_series(
     """
     p = _check_prior(P0, q, sigma_r)
     r = np.asarray(rel_positions, dtype=float)
-    if r.ndim != 2 or r.shape[1] != 2:
-        raise ValueError(f"rel_positions must have shape (N, 2), got {r.shape}")
+    if r.ndim != 2 or r.shape[1] not in (2, 3):
+        raise ValueError(f"rel_positions must have shape (N, 2) or (N, 3), got {r.shape}")
     n = r.shape[0]
     d = np.broadcast_to(np.asarray(dts, dtype=float), (n,)).copy()
     if not np.all(np.isfinite(d)) or np.any(d < 0.0):
@@ -185,10 +192,12 @@ def pcrlb_series(
     if not np.all(np.isfinite(r)):
         raise ValueError("rel_positions must be finite")
     rng = np.hypot(r[:, 0], r[:, 1])
+    if r.shape[1] == 3:
+        rng = np.hypot(rng, r[:, 2])
     if np.any(rng == 0.0):
         raise ValueError("rel_positions has a zero range: the range to the target must be > 0")
     h = np.zeros((n, 4))
-    h[:, :2] = r / rng[:, None]  # (P3)
+    h[:, :2] = r[:, :2] / rng[:, None]  # (P3)
     f = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
     f[:, 0, 2] = d
     f[:, 1, 3] = d

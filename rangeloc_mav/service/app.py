@@ -398,7 +398,7 @@ class Service:
             return
         heading = self.yaw if self.yaw is not None else (
             math.atan2(pose.ve, pose.vn) if math.hypot(pose.vn, pose.ve) > 0.5 else 0.0)
-        own = OwnState(m.time_s, (pose.north, pose.east), (pose.vn, pose.ve), heading)
+        own = OwnState(m.time_s, (pose.north, pose.east), (pose.vn, pose.ve), heading, pose.down)
         if self.supervisor.stream != Stream.GUIDANCE:
             # Not flying the law: the next flown heading must turn from the vehicle's real heading,
             # not from a chain of headings nobody flew.
@@ -409,15 +409,17 @@ class Service:
         cmd = result.command
         velocity: tuple[float, float] | None = None
         if cmd is not None and est is not None:
-            velocity, limited = limit_standoff(cmd.velocity, own.position, est.position,
-                                               self.config.safety.min_standoff)
+            velocity, limited = limit_standoff(
+                cmd.velocity, own.position, est.position, self.config.safety.min_standoff,
+                height=-self.config.estimator.target_altitude - pose.down)
             self.commands_sent["standoff_limited"] += int(limited)
             self.streamer.set_command(velocity, cmd.yaw)
         # After the setpoint: counters, the FIM and the tlog record are not on the range -> setpoint path.
         if up.accepted:
             self.ranges_accepted += 1
             if est is not None:
-                self._add_fim(own.position, est.position, m.sigma_m)
+                self._add_fim(own.position, est.position, m.sigma_m,
+                              -self.config.estimator.target_altitude - pose.down)
         elif up.rejection is not None:
             self.ranges_rejected[up.rejection.reason] += 1
         if est is not None:
@@ -444,10 +446,11 @@ class Service:
             det_fim=self.fim.det if self.fim.count >= 2 else math.nan,
         ))
 
-    def _add_fim(self, observer: tuple[float, float], target: Any, sigma_m: float | None) -> None:
-        rel = (observer[0] - float(target[0]), observer[1] - float(target[1]))
+    def _add_fim(self, observer: tuple[float, float], target: Any, sigma_m: float | None,
+                 height: float) -> None:
+        rel = (observer[0] - float(target[0]), observer[1] - float(target[1]), height)
         sigma = self.config.estimator.sigma_r if sigma_m is None else sigma_m
-        if rel != (0.0, 0.0) and all(map(math.isfinite, rel)) and math.isfinite(sigma) and sigma > 0:
+        if rel != (0.0, 0.0, 0.0) and all(map(math.isfinite, rel)) and math.isfinite(sigma) and sigma > 0:
             self.fim.add(rel, sigma)
 
     # --- send ---------------------------------------------------------------------------------

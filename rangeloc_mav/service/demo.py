@@ -35,7 +35,7 @@ from rangeloc_sim.testing import free_udp_port, stop_process
 
 from rangeloc_mav.resources import config_file
 
-DEFAULT_SCENARIO = config_file("scenarios", "paper.yaml")
+DEFAULT_SCENARIO = config_file("scenarios", "ring-start.yaml")  # slant ranges from 15 m
 DEFAULT_CONFIG = config_file("rangeloc-mav.yaml")
 GCS_SYSTEM, GCS_COMPONENT = 255, 190
 STOP_TIMEOUT_S = 3.0  # SIGTERM -> exit before SIGKILL (the service's goal is 2 s)
@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=14540, help="UDP port the service listens on (default 14540)")
     p.add_argument("--out", default="demo-out", help="directory for the tlog, plots, logs (default demo-out)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line")
-    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="stub scenario (default paper.yaml)")
+    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="stub scenario (default ring-start.yaml: slant ranges from 15 m)")
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="service config to start from")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-plots", action="store_true")
@@ -191,6 +191,9 @@ def service_config(
     if alt is not None:
         g["altitude"] = max(float(alt), 5.0)
     cfg["guidance"] = g
+    geometry = (scenario.get("sensor") or {}).get("geometry")
+    if geometry is not None:  # the stub's radio: slant (the default), or the paper's plane
+        cfg["estimator"] = {**cfg.get("estimator", {}), "range_geometry": geometry}
     # The paper's target drifts at 5.8 m/s and the observer follows it: a wider fence than the
     # example's 300 m, so that the demo shows tracking rather than the geofence hold.
     cfg["safety"] = {**cfg.get("safety", {}), "geofence_radius": 1000.0}

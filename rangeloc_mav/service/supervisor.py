@@ -376,15 +376,21 @@ def limit_standoff(
     target: tuple[float, float],
     min_standoff: float,
     horizon_s: float = 1.0,
+    height: float = 0.0,
 ) -> tuple[tuple[float, float], bool]:
     """Remove the inward part of `velocity` that would bring the observer within min_standoff.
 
-    The inward (toward the target estimate) speed is capped at (distance - min_standoff) /
-    horizon_s, so the observer slows its approach and never crosses the circle; the tangential
-    part is kept. Returns (velocity, limited).
+    min_standoff is the 3-D distance to the target, the observer `height` m above it (a drone 15 m
+    over a target is 15 m away): the horizontal velocity is limited at the horizontal radius
+    sqrt(min_standoff^2 - height^2), and not at all from min_standoff or more above. The inward
+    (toward the target estimate) speed is capped at (distance - that radius) / horizon_s, so the
+    observer slows its approach and never crosses the circle; the tangential part is kept.
+    Returns (velocity, limited).
     """
     dn, de = observer[0] - target[0], observer[1] - target[1]
     dist = math.hypot(dn, de)
+    if height != 0.0:
+        min_standoff = math.sqrt(max(min_standoff * min_standoff - height * height, 0.0))
     if min_standoff <= 0 or dist == 0.0 or not math.isfinite(dist):
         return velocity, False
     un, ue = dn / dist, de / dist  # outward unit vector
