@@ -224,9 +224,9 @@ class EstimatorConfig:
     consistency_window: int = 20  # accepted ranges whose mean NIS the consistency monitor watches (0 = off)
     consistency_nis: float = 3.0  # window mean NIS above this: the filter is wrong, restart with reinit_mode
     widen_min_track: float = 10.0  # s converged before the NIS window for the monitor to widen, not restart
-    range_geometry: Literal["slant", "horizontal"] = "slant"  # slant: a radio's 3-D range; horizontal: the plane
+    range_geometry: Literal["slant", "horizontal"] = "slant"  # slant: a radio's 3-D range; horizontal: plane
     target_altitude: float = 0.0  # m above the local origin (home) of the target; ranges are slant ranges
-    target_altitude_sigma: float = 2.0  # m, 1-sigma of target_altitude (terrain, antenna), folded into R
+    target_altitude_sigma: float = 2.0  # m, 1-sigma of target_altitude (terrain, antenna); folded into R
     init: InitConfig = field(default_factory=InitConfig)
 
     def __post_init__(self) -> None:

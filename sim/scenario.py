@@ -100,7 +100,7 @@ class SensorSpec:
     outlier_size: float = 0.0  # m, added to an outlier
     min_range: float = 0.2  # m
     max_range: float = 650.0  # m (DISTANCE_SENSOR carries cm in a uint16)
-    geometry: Literal["horizontal", "slant"] = "slant"  # slant: 3-D distance (a radio); horizontal: the paper's plane
+    geometry: Literal["horizontal", "slant"] = "slant"  # slant: 3-D distance (a radio); horizontal: paper
 
     def __post_init__(self) -> None:
         _check(self.sigma >= 0, "sigma", "must be >= 0")

@@ -224,7 +224,7 @@ class SensorParams:
     outlier_size: float = 0.0  # m
     min_range: float = 0.0  # m; a true range outside [min, max] gives no reading
     max_range: float = 1.0e4  # m
-    geometry: Literal["horizontal", "slant"] = "slant"  # slant: what a radio measures; horizontal: the paper's 2-D range
+    geometry: Literal["horizontal", "slant"] = "slant"  # slant: what a radio measures; horizontal: 2-D
 
 
 @dataclass(frozen=True)

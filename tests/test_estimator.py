@@ -182,7 +182,8 @@ def test_nonfinite_observer_and_time_rejected() -> None:
     tr = _started_tracker()
     u = tr.process(RangeMeasurement(1.0, 40.0), (math.nan, 0.0, 0.0))
     assert u.rejection.reason == "observer position not finite"
-    assert tr.process(RangeMeasurement(math.inf, 40.0), (40.0, 0.0, 0.0)).rejection.reason == "time not finite"
+    u = tr.process(RangeMeasurement(math.inf, 40.0), (40.0, 0.0, 0.0))
+    assert u.rejection.reason == "time not finite"
     assert tr.rejected == 2
 
 
@@ -241,7 +242,8 @@ def test_consecutive_rejections_inflate_first_then_restart() -> None:
     n = tr.config.max_consecutive_rejections
     f = tr.filter
     for k in range(1, n):
-        assert not tr.process(RangeMeasurement(t0 + 0.1 * k, 140.0), (*_on_circle(t0 + 0.1 * k), 0.0)).accepted
+        t = t0 + 0.1 * k
+        assert not tr.process(RangeMeasurement(t, 140.0), (*_on_circle(t), 0.0)).accepted
     t0 += 0.1 * n
     u = tr.process(RangeMeasurement(t0, 140.0), (*_on_circle(t0), 0.0))
     assert u.accepted and u.reinitialised and tr.mode == "ekf" and tr.filter is f

@@ -6,7 +6,8 @@
 bank (cf. MATLAB's initapekf, which does the same along the range for bearings-only) puts
 `ring_hypotheses` EKFs evenly around the circle, each with a radial 1-sigma of the range noise
 (of the horizontal radius a slant range implies, range_model.ring_radius (R5), from a height
-above the target) and a tangential 1-sigma of `ring_spacing_sigma` x the arc spacing, so that together they cover
+above the target) and a tangential 1-sigma of `ring_spacing_sigma` x the arc spacing, so that
+together they cover
 the ring; velocity is unknown (0 +- ring_velocity_sigma). Each range updates every hypothesis and
 multiplies its weight by the measurement likelihood (log weights, normalised every step).
 Hypotheses below `ring_prune_weight` are dropped.

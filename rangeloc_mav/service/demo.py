@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=14540, help="UDP port the service listens on (default 14540)")
     p.add_argument("--out", default="demo-out", help="directory for the tlog, plots, logs (default demo-out)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line")
-    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="stub scenario (default ring-start.yaml: slant ranges from 15 m)")
+    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO),
+                   help="stub scenario (default ring-start.yaml: slant ranges from 15 m)")
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="service config to start from")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-plots", action="store_true")
