@@ -252,7 +252,7 @@ class EstimatorConfig:
         require(0 <= self.batch_window <= 30 and math.isfinite(self.batch_window), "batch_window",
                 "must be in [0, 30] s")
         require(math.isfinite(self.target_altitude), "target_altitude", "must be finite")
-        require(0 <= self.target_altitude_sigma < math.inf, "target_altitude_sigma", "must be >= 0 and finite")
+        require(0 <= self.target_altitude_sigma < math.inf, "target_altitude_sigma", "must be >= 0, finite")
 
 
 # pso, orbit and straight are the comparison baselines of the evaluation, not for flight
