@@ -27,12 +27,17 @@ from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
 SCENARIO = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "slow-observer-crossing.yaml"
 
 
-@pytest.mark.parametrize(("run", "recovered_by"), [(37, 5.0), (65, None)])
+@pytest.mark.parametrize(("run", "recovered_by", "geometry"),
+                         [(37, 5.0, "horizontal"), (65, None, "horizontal"), (37, None, "slant"),
+                          (65, None, "slant")])
 def test_crossing_divergent_starts_recover_and_are_never_confidently_wrong(
-        run: int, recovered_by: float | None) -> None:
-    """Run 37 restarts at 7.2 s and is 2 m off at 16 s; run 65 restarts at 11 s and is still in
-    its ring bank at 16 s (error and sigma both ~80 m: wrong, but it says so)."""
-    sc = dataclasses.replace(load_scenario(SCENARIO), duration=16.0)
+        run: int, recovered_by: float | None, geometry: str) -> None:
+    """In the plane (where these runs were found), run 37 restarts at 7.2 s and is 2 m off at 16 s;
+    run 65 restarts at 11 s and is still in its ring bank at 16 s (error and sigma both ~80 m:
+    wrong, but it says so). From the scenario's 15 m with slant ranges the same draws fly other
+    paths (run 37 is 34 m off at 16 s, 2.4 m at 20 s): never confidently wrong is asked of both."""
+    sc = load_scenario(SCENARIO)
+    sc = dataclasses.replace(sc, duration=16.0, sensor=dataclasses.replace(sc.sensor, geometry=geometry))
     rec = run_closed_loop(sc, "band", run_seed(0, run))
     err = rec.error_m
     sigma = np.sqrt(rec.covariance[:, 0, 0] + rec.covariance[:, 1, 1])

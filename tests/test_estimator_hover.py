@@ -24,14 +24,13 @@ TLOG = FIXTURES / "e2e-ardupilot-hover-start.tlog"
 TRUTH = FIXTURES / "e2e-ardupilot-hover-start-truth.csv"
 
 
-# The flight was recorded when the stub sent horizontal ranges, with the vehicle at 10 m the whole time:
-# the same ranges as slant ones to a target at the vehicle's altitude, known exactly.
-HORIZONTAL_AT_10M = ("estimator.target_altitude=10", "estimator.target_altitude_sigma=0")
+# The flight was recorded when the stub sent horizontal ranges
+HORIZONTAL = ("estimator.range_geometry=horizontal",)
 
 
 def test_live_hover_start_keeps_its_track() -> None:
     # the service's estimator defaults, as the flight ran, with the geometry the recording had
-    rep = replay_tlog(TLOG, app_config=load_config(None, HORIZONTAL_AT_10M), truth=TRUTH)
+    rep = replay_tlog(TLOG, app_config=load_config(None, HORIZONTAL), truth=TRUTH)
     assert rep.truth is not None
     tc = rep.truth
     print(f"restarts {rep.reinitialisations}; final {tc.final_error_m:.2f} m; "

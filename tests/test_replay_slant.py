@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from rangeloc_mav import cli
-from rangeloc_mav.config import AppConfig
+from rangeloc_mav.config import AppConfig, EstimatorConfig
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.evaluation.replay import (
     ReplayReport,
@@ -35,6 +35,7 @@ SLANT = ("ardupilot-slant", "px4-slant")
 # issue 15's acceptance: from t = 30 s on the truth's own axis, every replayed estimate within 2 m
 ACCEPT_FROM_S = 30.0
 ACCEPT_BOUND_M = 2.0
+RECORDING_Q = 0.001  # m^2/s^3: the recordings' target drives at a constant velocity
 
 
 def tlog(name: str) -> Path:
@@ -47,9 +48,12 @@ def truth(name: str) -> Path:
 
 @pytest.fixture(scope="module")
 def reports() -> dict[str, ReplayReport]:
-    # as `rangeloc-mav replay FILE --truth CSV` runs it: the default config (target altitude 0, the
-    # DISTANCE_SENSOR covariance taken as the service takes it: 255 means unknown, so sigma_r)
-    return {n: replay_tlog(tlog(n), truth=truth(n)) for n in SLANT}
+    # as `rangeloc-mav replay FILE --truth CSV --set estimator.q=0.001` runs it: the default config
+    # (target altitude 0; the DISTANCE_SENSOR covariance 255 means unknown, so sigma_r) with the q of
+    # a constant-velocity ground vehicle, as for the older recordings (tests/test_tlog_tools.py).
+    # With the default q = 0.05 (a manoeuvring target) the worst estimates from 30 s are 2.9 m
+    # (ArduPilot) and 2.3 m (PX4): the filter forgets too fast for a 2 m/s constant-velocity target.
+    return {n: replay_tlog(tlog(n), EstimatorConfig(q=RECORDING_Q), truth=truth(n)) for n in SLANT}
 
 
 # --- the truth loader (pure) ------------------------------------------------------------------

@@ -32,9 +32,9 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # its noise (100 or 1 cm^2 for a 1 m sigma): replay them with a near-CV process noise and the
 # configured sigma. With the default q = 0.05 the EKF drifts off on both flights (14 m and
 # 100 m final error), which is the estimator's tuning, not the replay.
-# The two shared recordings' radio measured the *horizontal* range, with the vehicle at 15 m: the same
-# ranges as slant ones to a target at the vehicle's altitude (the take-off aside), known exactly.
-RECORDING_ESTIMATOR = EstimatorConfig(q=0.001, target_altitude=15.0, target_altitude_sigma=0.0)
+# The two shared recordings' radio measured the *horizontal* range (the slant ones are
+# tests/test_replay_slant.py)
+RECORDING_ESTIMATOR = EstimatorConfig(q=0.001, range_geometry="horizontal")
 # Measured on these fixtures with RECORDING_ESTIMATOR (commit 4878c42, the hover reopen of the ring
 # bank): max error from t = 40 s on 1.4 m (ArduPilot) and 3.7 m (PX4); final 1.3 m and 0.8 m; above
 # 95 m in the first 3 s (the ring bank's start). The PX4 flight hovers before it is engaged and the
@@ -183,9 +183,8 @@ def test_replay_measures_a_difference_from_logged_estimates(tmp_path: Path) -> N
 # --- a tlog written by the service itself (rangeloc-mav demo, PX4 flavour) ---------------------
 
 SERVICE_TLOG = FIXTURES / "replay-service-px4-demo.tlog"
-# what the demo flew with; the stub sent horizontal ranges then, from 10 m (see RECORDING_ESTIMATOR)
-DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0},
-               "estimator": {"target_altitude": 10.0, "target_altitude_sigma": 0.0}}
+# what the demo flew with; the stub sent horizontal ranges then
+DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0}, "estimator": {"range_geometry": "horizontal"}}
 
 
 def test_replay_reads_the_services_own_records() -> None:
@@ -243,7 +242,7 @@ def test_plot_uses_logged_estimates(tmp_path: Path) -> None:
 def test_replay_command_json(capsys: pytest.CaptureFixture[str]) -> None:
     name = "ardupilot-guided"
     rc = cli.main(["replay", str(tlog(name)), "--json", "--ignore-covariance", "--set", "estimator.q=0.001",
-                   "--truth", str(truth(name))])
+                   "--set", "estimator.range_geometry=horizontal", "--truth", str(truth(name))])
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["range_records"] == 601 and out["ranges_replayed"] == 601

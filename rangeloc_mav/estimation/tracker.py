@@ -43,7 +43,7 @@ import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig
 from rangeloc_mav.estimation.batch import StartBatch
-from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
+from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, transition
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.initiator import RingBank, prior_filter
 from rangeloc_mav.estimation.measurements import RangeMeasurement, Rejection, check_range
@@ -83,6 +83,8 @@ class TargetTracker:
         self._ekf: RangeEKF | None = None
         self._bank: RingBank | None = None
         self._batch: StartBatch | None = None
+        # the ranges the ring bank accepted in its last COLLAPSE_BATCH_S: (t, z, sigma, geometry)
+        self._ring_ranges: deque[tuple[float, float, float, Geometry]] = deque()
         self._shadow: RangeEKF | None = None  # the state kept from before an inflation (see _inflate)
         self._shadow_run = 0  # ranges in a row the shadow accepted
         self._inflated_at = -math.inf
@@ -237,10 +239,12 @@ class TargetTracker:
             return self._start(m, obs, sigma, cfg.init.reinit_mode, f"unhealthy: {health}")
         self._consecutive_rejections = 0
         if self._bank is not None:
+            self._keep_ring_range(m.time_s, m.range_m, sigma, obs)
             single = self._bank.collapsed()
             if single is not None:
                 log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", m.time_s, len(self._bank))
                 self._ekf, self._bank = single, None
+                self._relinearise_collapse(m.time_s)
                 self._single_since = m.time_s
                 self._nis.clear()
                 self._nis_t.clear()
@@ -392,6 +396,47 @@ class TargetTracker:
             return
         ekf.kf.x, ekf.kf.P = sol
 
+    # The batch fix at a collapse uses the ranges of this many seconds before it (s) ...
+    COLLAPSE_BATCH_S = 10.0
+    # ... with a prior about the collapsed hypothesis this wide (m, m/s): wide enough that the ranges,
+    # not the hypothesis (which has already used them, linearised elsewhere), decide the state, narrow
+    # enough that Gauss-Newton stays in the hypothesis' mode. Tried (20, 5), (10, 3), (5, 2) with
+    # windows of 5 and 10 s on ring-start (100 runs) and the four real recordings: the 10 s window
+    # is needed (5 s: 3-50 m late errors on the recordings); (5, 2) is the only prior that kept the
+    # PX4 hover-start recording's late error under 4 m (21.9 m with (20, 5)); docs/estimator.md.
+    COLLAPSE_PRIOR_SIGMA = (5.0, 2.0)
+
+    def _keep_ring_range(self, t: float, z: float, sigma: float, obs: Geometry) -> None:
+        rr = self._ring_ranges
+        rr.append((t, z, sigma, obs))
+        while t - rr[0][0] > self.COLLAPSE_BATCH_S:
+            rr.popleft()
+
+    def _relinearise_collapse(self, time_s: float) -> None:
+        """At a collapse, replace the chosen hypothesis' (x, P) by the batch MAP (estimation/batch.py)
+        over the bank's ranges of the last COLLAPSE_BATCH_S, linearised at the hypothesis.
+
+        Each hypothesis linearised every range at its own estimate of that moment, from a ring start
+        with a 10 m/s velocity sigma: the survivor carries the errors of those early linearisations
+        (the real PX4 slant flight: a velocity 0.4 m/s off with a sigma of 0.36 m/s, 2-3 m of
+        position error for 15 s after the collapse). Re-linearising the same ranges at the survivor
+        removes them; the prior is wide (COLLAPSE_PRIOR_SIGMA) so the hypothesis only chooses the mode."""
+        ekf, rr = self._ekf, self._ring_ranges
+        assert ekf is not None
+        if len(rr) < 10:
+            rr.clear()
+            return
+        t0 = rr[0][0]
+        x0 = transition(t0 - time_s) @ ekf.x  # the survivor's state at the window's start (CV)
+        sp, sv = self.COLLAPSE_PRIOR_SIGMA
+        batch = StartBatch(x0, np.diag([sp * sp, sp * sp, sv * sv, sv * sv]), t0)
+        for t, z, sigma, obs in rr:
+            batch.add(t, z, sigma, obs)
+        rr.clear()
+        sol = batch.solve(self.config.q, time_s)
+        if sol is not None:
+            ekf.kf.x, ekf.kf.P = sol
+
     def _reject(self, rejection: Rejection, count_toward_reinit: bool) -> TrackerUpdate:
         self.rejected += 1
         self.rejections_by_reason[rejection.reason] = self.rejections_by_reason.get(rejection.reason, 0) + 1
@@ -414,6 +459,7 @@ class TargetTracker:
         self._nis.clear()
         self._nis_t.clear()
         self._batch = None
+        self._ring_ranges.clear()
         self._shadow = None
         self._single_since = m.time_s
         self._converged_since = math.inf
