@@ -51,11 +51,11 @@ def test_second_order_terms_match_the_numerical_hessian() -> None:
         hess = np.empty((2, 2))
         for i in range(2):
             for j in range(2):
-                def f(a: float, b: float, i: int = i, j: int = j) -> float:
-                    d = [dn, de]
+                def f(a: float, b: float, i: int = i, j: int = j, at: tuple = (dn, de, height)) -> float:
+                    d = [at[0], at[1]]
                     d[i] += a
                     d[j] += b
-                    return slant_range(d[0], d[1], height)
+                    return slant_range(d[0], d[1], at[2])
                 hess[i, j] = (f(eps, eps) - f(eps, -eps) - f(-eps, eps) + f(-eps, -eps)) / (4 * eps * eps)
         pp = p[:2, :2]
         bias, var = second_order_terms(dn, de, height, p)
@@ -65,7 +65,8 @@ def test_second_order_terms_match_the_numerical_hessian() -> None:
 
 def test_ekf_update_in_3d_matches_the_plane_at_zero_height() -> None:
     x0, p0 = np.array([30.0, 40.0, 1.0, 0.0]), np.diag([25.0, 25.0, 1.0, 1.0])
-    flat, slant = RangeEKF(x0, p0, 0.0, 0.05, second_order=True), RangeEKF(x0, p0, 0.0, 0.05, second_order=True)
+    flat = RangeEKF(x0, p0, 0.0, 0.05, second_order=True)
+    slant = RangeEKF(x0, p0, 0.0, 0.05, second_order=True)
     flat.update(48.0, 1.0, (0.0, 0.0, 0.0))
     slant.update(math.hypot(48.0, 20.0), 1.0, (0.0, 0.0, 20.0))
     assert np.all(np.isfinite(slant.x)) and np.all(np.isfinite(slant.P))

@@ -184,7 +184,8 @@ def test_replay_measures_a_difference_from_logged_estimates(tmp_path: Path) -> N
 
 SERVICE_TLOG = FIXTURES / "replay-service-px4-demo.tlog"
 # what the demo flew with; the stub sent horizontal ranges then
-DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0}, "estimator": {"range_geometry": "horizontal"}}
+DEMO_CONFIG = {"guidance": {"speed": 20.0, "max_turn_rate": 1.0},
+               "estimator": {"range_geometry": "horizontal"}}
 
 
 def test_replay_reads_the_services_own_records() -> None:
