@@ -52,10 +52,11 @@ def test_packaged_unit_is_the_config_unit() -> None:
 def test_default_lookups_go_through_importlib_resources() -> None:
     root = files(CONFIG_PACKAGE)
     assert default_unit_source() == Path(str(root.joinpath(SERVICE_NAME)))
-    scenario, example = root.joinpath("scenarios", "paper.yaml"), root.joinpath("rangeloc-mav.yaml")
+    # the demo flies the real geometry (slant ranges from 15 m); the bench's offline figure the paper's
+    scenario, example = root.joinpath("scenarios", "ring-start.yaml"), root.joinpath("rangeloc-mav.yaml")
     assert (Path(str(scenario)), Path(str(example))) == (demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG)
-    assert bench.PAPER_SCENARIO == demo.DEFAULT_SCENARIO
-    for path in (default_unit_source(), demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG):
+    assert bench.PAPER_SCENARIO == Path(str(root.joinpath("scenarios", "paper.yaml")))
+    for path in (default_unit_source(), demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG, bench.PAPER_SCENARIO):
         assert path.is_file(), path
 
 
