@@ -55,7 +55,7 @@ def test_default_lookups_go_through_importlib_resources() -> None:
     # the demo flies the real geometry (slant ranges from 15 m); the bench's offline figure the paper's
     scenario, example = root.joinpath("scenarios", "ring-start.yaml"), root.joinpath("rangeloc-mav.yaml")
     assert (Path(str(scenario)), Path(str(example))) == (demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG)
-    assert bench.PAPER_SCENARIO == Path(str(root.joinpath("scenarios", "paper.yaml")))
+    assert Path(str(root.joinpath("scenarios", "paper.yaml"))) == bench.PAPER_SCENARIO
     for path in (default_unit_source(), demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG, bench.PAPER_SCENARIO):
         assert path.is_file(), path
 
