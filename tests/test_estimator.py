@@ -213,7 +213,8 @@ def test_consecutive_rejections_reinitialise() -> None:
     n = tr.config.max_consecutive_rejections
     for k in range(1, n):
         u = tr.process(RangeMeasurement(0.1 * k, 140.0), (40.0, 0.0, 0.0))  # 100 m off: gated
-        assert not u.accepted and u.rejection.reason == GATE_REASON and u.rejection.nis > 1000
+        # > 100, not ~ 10^4: the learned noise (estimation/noise.py) takes the step as a little noise
+        assert not u.accepted and u.rejection.reason == GATE_REASON and u.rejection.nis > 100
     u = tr.process(RangeMeasurement(0.1 * n, 140.0), (40.0, 0.0, 0.0))
     assert u.accepted and u.reinitialised and tr.last_reinit_reason == "too many consecutive rejections"
     assert tr.rejections_by_reason == {GATE_REASON: n - 1} and tr.mode == "ring"

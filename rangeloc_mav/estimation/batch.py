@@ -47,18 +47,20 @@ class StartBatch:
         self._info0 = np.linalg.inv(self.p0)  # P0^-1 of (B3)
         self.t0 = float(t0)
         self.xmap = self.x0.copy()  # the last solution, at t0: the next solve starts here
-        # one row per range: t - t0, observer north, observer east, z, 1/sigma^2, height (grown by doubling)
-        self._data = np.empty((64, 6))
+        # one row per range: t - t0, observer north, observer east, z, 1/sigma^2, height, and the
+        # learned noise scale sigma was computed with (estimation/noise.py) (grown by doubling)
+        self._data = np.empty((64, 7))
         self._n = 0
 
     def __len__(self) -> int:
         return self._n
 
-    def add(self, time_s: float, z: float, sigma: float, observer: Geometry) -> None:
+    def add(self, time_s: float, z: float, sigma: float, observer: Geometry, noise_scale: float = 1.0,
+            ) -> None:
         if self._n == self._data.shape[0]:
             self._data = np.concatenate([self._data, np.empty_like(self._data)])
         self._data[self._n] = (time_s - self.t0, observer[0], observer[1], z, 1.0 / (sigma * sigma),
-                               observer[2])
+                               observer[2], noise_scale)
         self._n += 1
 
     def _residuals(self, x: np.ndarray, dt: np.ndarray, o: np.ndarray, z: np.ndarray,
@@ -70,10 +72,18 @@ class StartBatch:
         cost = float(dx0 @ self._info0 @ dx0 + (w * res * res).sum())  # (B3)
         return cost, d, h, res
 
-    def solve(self, q: float, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(x, P) at time_s by (B4)-(B7), or None when the geometry is degenerate."""
+    def solve(
+        self, q: float, time_s: float, noise_scale: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(x, P) at time_s by (B4)-(B7), or None when the geometry is degenerate.
+
+        Every range is weighted with the range noise learned by now (`noise_scale`, estimation/noise.py),
+        not the one it was added with: a start's early ranges are re-weighted once the noise is known.
+        """
         data = self._data[: self._n]
         dt, o, z, w, height = data[:, 0], data[:, 1:3], data[:, 3], data[:, 4], data[:, 5]
+        if noise_scale != 1.0 or (data[:, 6] != 1.0).any():
+            w = w * (data[:, 6] / noise_scale) ** 2
         x = self.xmap.copy()
         cost, d, h, res = self._residuals(x, dt, o, z, w, height)
         for _ in range(self.MAX_ITERATIONS):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +14,7 @@ class Estimate:
 
     covariance is the 4x4 covariance of [north, east, v_north, v_east].
     healthy: the filter's numbers are sane; converged: position 1-sigma below the configured radius.
+    range_sigma_m: the range noise 1-sigma the estimator uses now (learned, estimation/noise.py), m.
     """
 
     time_s: float
@@ -21,6 +23,7 @@ class Estimate:
     covariance: np.ndarray
     healthy: bool = True
     converged: bool = False
+    range_sigma_m: float = math.nan
 
     @property
     def position_sigma_m(self) -> float:

@@ -47,6 +47,7 @@ from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, transition
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.initiator import RingBank, prior_filter
 from rangeloc_mav.estimation.measurements import RangeMeasurement, Rejection, check_range
+from rangeloc_mav.estimation.noise import RangeNoiseEstimator
 from rangeloc_mav.estimation.range_model import Geometry, geometry, range_sigma, slant_range
 
 log = logging.getLogger(__name__)
@@ -79,7 +80,8 @@ class TargetTracker:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the target and zero the counters."""
+        """Forget the target (and the learned range noise) and zero the counters."""
+        self.noise = RangeNoiseEstimator()
         self._ekf: RangeEKF | None = None
         self._bank: RingBank | None = None
         self._batch: StartBatch | None = None
@@ -93,7 +95,7 @@ class TargetTracker:
         self._converged_since = math.inf  # when the single EKF's estimate first was converged
         self._run_started = math.inf  # time of the first rejection of the current run
         self._consecutive_rejections = 0
-        self._nis: deque[float] = deque(maxlen=max(1, self.config.consistency_window))
+        self._nis: deque[tuple[float, float]] = deque(maxlen=max(1, self.config.consistency_window))
         self._nis_t: deque[float] = deque(maxlen=max(1, self.config.consistency_window))
         self.accepted = 0
         self.rejected = 0
@@ -163,6 +165,7 @@ class TargetTracker:
             covariance=p,
             healthy=healthy,
             converged=converged,
+            range_sigma_m=self.config.sigma_r * self.noise.scale,
         )
 
     def mean_nis(self) -> float | None:
@@ -170,14 +173,23 @@ class TargetTracker:
         before any, while the ring bank runs or with the monitor off)."""
         if self.config.consistency_window <= 0 or not self._nis or self._bank is not None:
             return None
-        return sum(self._nis) / len(self._nis)
+        return self._window_mean()
+
+    def _window_mean(self) -> float:
+        """Mean NIS of the window, each range's NIS scaled down to the range noise learned by now
+        (the window holds (NIS, scale^2) of each range's time): while the noise is being learned, a
+        NIS against too small a noise says "more noise than I was told", not "wrong filter". Never
+        scaled up: an early noise estimate that an outlier inflated must not turn old ranges into
+        evidence against the filter."""
+        now = self.noise.scale**2
+        return sum(nis * min(1.0, s2 / now) for nis, s2 in self._nis) / len(self._nis)
 
     def _consistent(self) -> bool:
         """False while the NIS window (at least half full) says the filter does not fit its ranges."""
         n = self.config.consistency_window
         if n <= 0 or len(self._nis) < max(1, n // 2) or self._bank is not None:
             return True
-        return sum(self._nis) / len(self._nis) <= self.config.consistency_nis
+        return self._window_mean() <= self.config.consistency_nis
 
     # --- the step -----------------------------------------------------------------------------
 
@@ -196,8 +208,9 @@ class TargetTracker:
         obs = geometry(observer_position, -cfg.target_altitude)
         if cfg.range_geometry == "horizontal":  # ranges in the target's plane (the paper, a simulation)
             obs = (obs[0], obs[1], 0.0)
-        sigma = range_sigma(cfg.sigma_r if m.sigma_m is None else m.sigma_m, m.range_m, obs[2],
-                            cfg.target_altitude_sigma)
+        nominal = cfg.sigma_r if m.sigma_m is None else m.sigma_m
+        self.noise.add(m.time_s, m.range_m, nominal, from_message=m.sigma_m is not None)
+        sigma = range_sigma(nominal * self.noise.scale, m.range_m, obs[2], cfg.target_altitude_sigma)
 
         t = self.time_s
         if t is None:
@@ -249,10 +262,10 @@ class TargetTracker:
                 self._nis.clear()
                 self._nis_t.clear()
         elif cfg.consistency_window > 0:
-            self._nis.append(nis)
+            self._nis.append((nis, self.noise.scale**2))
             self._nis_t.append(m.time_s)
             if len(self._nis) == cfg.consistency_window:
-                mean = sum(self._nis) / cfg.consistency_window
+                mean = self._window_mean()
                 if mean > cfg.consistency_nis:
                     why = f"inconsistent: mean NIS {mean:.1f} over the last {cfg.consistency_window} ranges"
                     if not self._can_widen(m.time_s):
@@ -389,8 +402,8 @@ class TargetTracker:
         if m.time_s - batch.t0 > self.config.batch_window:
             self._batch = None
             return
-        batch.add(m.time_s, m.range_m, sigma, obs)
-        sol = batch.solve(self.config.q, m.time_s)
+        batch.add(m.time_s, m.range_m, sigma, obs, self.noise.scale)
+        sol = batch.solve(self.config.q, m.time_s, self.noise.scale)
         if sol is None:  # degenerate geometry: keep the EKF's own update
             self._batch = None
             return

@@ -350,7 +350,7 @@ _COV_INDEX = [(i, j) for i in range(4) for j in range(i, 4)]  # upper triangle, 
 # 5..14 covariance of [n, e, vn, ve] upper triangle row-major (00 01 02 03 11 12 13 22 23 33),
 # 15 healthy (0/1), 16 converged (0/1), 17 position_sigma_m.
 ESTIMATE_FIELDS = ("time_s", "north", "east", "vn", "ve", *(f"p{i}{j}" for i, j in _COV_INDEX),
-                   "healthy", "converged", "position_sigma_m")
+                   "healthy", "converged", "position_sigma_m", "range_sigma_m")
 
 # RL_CMD data, in this order (NaN when not applicable).
 DECISION_FIELDS = (
@@ -379,7 +379,7 @@ def estimate_record(est: Estimate) -> Any:
     cov = np.asarray(est.covariance, dtype=float)
     values = [est.time_s, est.position[0], est.position[1], est.velocity[0], est.velocity[1]]
     values += [cov[i, j] for i, j in _COV_INDEX]
-    values += [float(est.healthy), float(est.converged), est.position_sigma_m]
+    values += [float(est.healthy), float(est.converged), est.position_sigma_m, est.range_sigma_m]
     return _record(RL_EST, est.time_s, values)
 
 
@@ -425,7 +425,8 @@ def decode_estimate_record(msg: Any) -> Estimate | None:
     for k, (i, j) in enumerate(_COV_INDEX):
         cov[i, j] = cov[j, i] = v[5 + k]
     return Estimate(time_s=msg.time_usec / 1e6, position=(v[1], v[2]), velocity=(v[3], v[4]), covariance=cov,
-                    healthy=v[15] > 0.5, converged=v[16] > 0.5)
+                    healthy=v[15] > 0.5, converged=v[16] > 0.5,
+                    range_sigma_m=v[18] if len(v) > 18 else math.nan)
 
 
 def decode_decision_record(msg: Any) -> DecisionRecord | None:
