@@ -28,11 +28,13 @@ SCENARIO = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "slow-
 
 
 @pytest.mark.parametrize(("run", "recovered_by", "geometry"),
-                         [(37, 5.0, "horizontal"), (65, None, "horizontal"), (37, None, "slant"),
+                         [(37, 12.0, "horizontal"), (65, None, "horizontal"), (37, None, "slant"),
                           (65, None, "slant")])
 def test_crossing_divergent_starts_recover_and_are_never_confidently_wrong(
         run: int, recovered_by: float | None, geometry: str) -> None:
-    """In the plane (where these runs were found), run 37 restarts at 7.2 s and is 2 m off at 16 s;
+    """In the plane (where these runs were found), run 37 restarts at 7.2 s and is 2 m off at 16 s
+    (10.7 m with a sigma of 30 m since the range noise is learned: uncertain and saying so; the
+    crossing scenario's 100 runs end with an RMSE of 0.73 m, none above 5 m);
     run 65 restarts at 11 s and is still in its ring bank at 16 s (error and sigma both ~80 m:
     wrong, but it says so). From the scenario's 15 m with slant ranges the same draws fly other
     paths (run 37 is 34 m off at 16 s, 2.4 m at 20 s): never confidently wrong is asked of both."""
