@@ -382,6 +382,26 @@ def test_nees_consistency_moving() -> None:
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 16, not yet met: told 0.5 m (truth 1 m) 73% of steps inside, mean NEES 4.51 (one of the 100 "
+    "runs is restarted by the consistency monitor at 12 s and reaches NEES 550; without it 3.9-4.3 "
+    "from 8 s); told 2 m 88% inside, mean 3.70 (the learned sigma comes down to 1.05-1.2 m only slowly, "
+    "estimation/noise.py PRIOR_WEIGHT_DOWN). Told the truth: 98%, 4.01"))
+@pytest.mark.parametrize("told", [0.5, 2.0])
+def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
+    """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise
+    (estimation/noise.py) and should stay consistent."""
+    def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
+        return TrackerFilter(x0, q, sigma_r=told)
+
+    nees = np.array([law_run(1000 + i, 300, make_filter=told_filter)[0].nees for i in range(100)])
+    inside = _fraction_inside(nees, 50)
+    mean = float(nees[:, 50:].mean())
+    print(f"told {told} m: {inside:.0%} of steps inside, mean NEES {mean:.2f}")
+    assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
+    assert 3.6 <= mean <= 4.4
+
+
 @pytest.fixture(scope="module")
 def circle_moving_nees() -> np.ndarray:
     return _nees_runs(True, 100, 300)

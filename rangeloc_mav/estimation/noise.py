@@ -50,8 +50,9 @@ MAX_SPAN_S = 0.6
 # weight of the prior sigma, in triplets, when the ranges are noisier than it: the configured sigma_r
 # is a user's guess good to a factor of 2 (5 triplets: half the say after 0.5 s at 10 Hz) ...
 PRIOR_WEIGHT_UP = 5.0
-# ... and when they are quieter (50: half the say after 5 s)
-PRIOR_WEIGHT_DOWN = 50.0
+# ... and when they are quieter (10: half the say after 1 s; 50 left a filter told 2x the noise
+# underconfident for 30 s: NEES 3.5 against 4)
+PRIOR_WEIGHT_DOWN = 10.0
 # The message's covariance is a hint (it cannot even express more than 16 cm, MAVLINK.md): 1 triplet
 MESSAGE_PRIOR_WEIGHT = 1.0
 _MAD_TO_SIGMA = 1.4826

@@ -76,10 +76,11 @@ class TrackerFilter:
     """The TargetTracker with a `prior` start at x0 +- the prior sigmas, q as given."""
 
     def __init__(self, x0: np.ndarray, q: float, pos_sigma: float = PRIOR_POS, vel_sigma: float = PRIOR_VEL,
-                 ) -> None:
+                 sigma_r: float = SIGMA_R) -> None:
         init = InitConfig(mode="prior", position=(float(x0[0]), float(x0[1])), position_sigma=pos_sigma,
                           velocity=(float(x0[2]), float(x0[3])), velocity_sigma=vel_sigma)
-        self.tracker = TargetTracker(EstimatorConfig(init=init, q=q))
+        # sigma_r: the noise the tracker is told (the prior of the noise it learns, estimation/noise.py)
+        self.tracker = TargetTracker(EstimatorConfig(init=init, q=q, sigma_r=sigma_r))
 
     def step(self, t: float, z: float | None, observer: tuple[float, float], truth: np.ndarray,
              ) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,56 @@
+"""Repeat the end-to-end localisation flights and print how many passed (issue 16: 50 in a row).
+
+Each repetition runs the four flights that fly the guidance against the SITL stub and judge the
+final error (pymavlink and MAVSDK backends, PX4 and ArduPilot flavours) in one pytest process:
+    tests/test_service_e2e.py::test_target_localised_and_turn_limit_holds[px4|ardupilot]
+    tests/test_mavsdk_backend.py::test_target_localised_turn_limit_and_tlog[px4|ardupilot]
+CI runs them once, as part of the suite. Run: python scripts/repeat_e2e.py [--repeat N]
+(about 1.5 min per repetition on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+FLIGHTS = [
+    "tests/test_service_e2e.py::test_target_localised_and_turn_limit_holds",
+    "tests/test_mavsdk_backend.py::test_target_localised_turn_limit_and_tlog",
+]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=50)
+    n = ap.parse_args().repeat
+    passed = failed = streak = best = 0
+    failures: list[str] = []
+    t0 = time.monotonic()
+    for i in range(1, n + 1):
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rf", *FLIGHTS],
+                           cwd=REPO, capture_output=True, text=True)
+        out = p.stdout
+        ok = sum(int(x) for x in re.findall(r"(\d+) passed", out[-400:]))
+        bad = re.findall(r"^FAILED (\S+)", out, re.M)
+        errors = sum(int(x) for x in re.findall(r"(\d+) error", out[-400:]))
+        passed += ok
+        failed += len(bad) + errors
+        failures += [f"repetition {i}: {b}" for b in bad]
+        streak = streak + 1 if not bad and not errors and ok == 4 else 0
+        best = max(best, streak)
+        print(f"repetition {i}/{n}: {ok} passed, {len(bad) + errors} failed "
+              f"({time.monotonic() - t0:.0f} s)", flush=True)
+    print(f"flights passed {passed} of {passed + failed}; repetitions with all four passing in a row: "
+          f"{best} (of {n})")
+    for f in failures:
+        print("  " + f)
+    return 0 if failed == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
