@@ -407,6 +407,8 @@ class Vehicle:
         # above 254 is sent as 255 = unknown rather than a value that would understate the noise
         cov = round((s.sigma * 100.0) ** 2)
         cov = cov if cov <= 254 else 255
+        if s.reported_covariance is not None:
+            cov = s.reported_covariance
         self.ranges_sent += 1
         if self.range_links:
             for link in self.range_links:

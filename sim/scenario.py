@@ -101,9 +101,14 @@ class SensorSpec:
     min_range: float = 0.2  # m
     max_range: float = 650.0  # m (DISTANCE_SENSOR carries cm in a uint16)
     geometry: Literal["horizontal", "slant"] = "slant"  # slant: 3-D distance (a radio); horizontal: paper
+    # cm^2 the stub puts in DISTANCE_SENSOR's covariance; None: the true sigma^2 when it fits a uint8
+    # (< 255), else 255 = unknown. Real drivers put anything there (../fixtures: 100 and 1 at 1 m)
+    reported_covariance: int | None = None
 
     def __post_init__(self) -> None:
         _check(self.sigma >= 0, "sigma", "must be >= 0")
+        _check(self.reported_covariance is None or 0 <= self.reported_covariance <= 255,
+               "reported_covariance", "must be in 0..255")
         _check(self.rate > 0, "rate", "must be > 0")
         for name in ("dropout_probability", "outlier_probability"):
             _check(0 <= getattr(self, name) <= 1, name, "must be in [0, 1]")
@@ -194,7 +199,9 @@ class Scenario:
         return round(self.duration / self.dt)
 
     def sensor_params(self) -> SensorParams:
-        return SensorParams(**dataclasses.asdict(self.sensor))
+        fields = dataclasses.asdict(self.sensor)
+        del fields["reported_covariance"]  # what the radio says about itself, not how it measures
+        return SensorParams(**fields)
 
 
 # --- the validator ----------------------------------------------------------------------------
