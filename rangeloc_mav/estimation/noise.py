@@ -120,8 +120,15 @@ class RangeNoiseEstimator:
             sd2 = sum(min(v, c) ** 2 for v in u) / (n * _WINSOR_MEAN_SQUARE)
             if self._message_sigma:
                 n0 = MESSAGE_PRIOR_WEIGHT
+            elif sd2 > 1.0:
+                n0 = PRIOR_WEIGHT_UP
             else:
-                n0 = PRIOR_WEIGHT_UP if sd2 > 1.0 else PRIOR_WEIGHT_DOWN
+                n0 = PRIOR_WEIGHT_DOWN
+                # going down, take the estimate's upper 2-sigma bound (its relative sd is
+                # sqrt(2 / n_eff), n_eff ~ n / 1.5: overlapping triplets share ranges): at 10 s of a
+                # truthful filter it read 0.81 in 1 run of 100, the consistency monitor took the
+                # filter's NIS as inflated and restarted a good track (paper.yaml, 1000 runs: 1)
+                sd2 = min(1.0, sd2 * (1.0 + 2.0 * math.sqrt(3.0 / n)))
             self._scale = math.sqrt((n0 + n * sd2) / (n0 + n))  # (N4)
 
     @property
