@@ -17,6 +17,8 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from rangeloc_mav.link_url import parse_url  # pure: the config stays free of I/O modules
+
 T = TypeVar("T")
 
 
@@ -256,7 +258,7 @@ class EstimatorConfig:
 
 
 # pso, orbit and straight are the comparison baselines of the evaluation, not for flight
-StrategyName = Literal["analytic", "band", "pso", "orbit", "straight"]
+StrategyName = Literal["analytic", "band", "plan", "pso", "orbit", "straight"]
 
 
 @dataclass(frozen=True)
@@ -290,8 +292,6 @@ class GuidanceConfig:
 def check_link_url(url: str, key: str) -> None:
     """Raise ConfigError(key) unless url is a link URL the transports open (udpin:/udpout:/tcp:HOST:PORT,
     serial:/dev/ttyX:BAUD or /dev/ttyX[,BAUD])."""
-    from rangeloc_mav.mavlink.transport import parse_url  # lazy: the config stays free of I/O modules
-
     try:
         parse_url(url)
     except ValueError as exc:

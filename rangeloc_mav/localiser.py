@@ -16,7 +16,7 @@ from rangeloc_mav.config import EstimatorConfig, GuidanceConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker, TrackerUpdate
 from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
-from rangeloc_mav.guidance.strategies import GuidanceProblem, HeadingStrategy, make_strategy
+from rangeloc_mav.guidance.strategies import GuidanceProblem, HeadingStrategy, Hypotheses, make_strategy
 
 # Below this interval two ranges are treated as one step (duplicates, clock jitter).
 _MIN_STEP_S = 1e-3
@@ -74,6 +74,21 @@ class Localiser:
         self.tracker = TargetTracker(estimator)
         self.strategy = strategy if strategy is not None else make_strategy(guidance, rng)
         self.last_command: Command | None = None
+        # only `plan` reads the ring bank's hypotheses: the others do not pay for building them
+        self._wants_hypotheses = guidance.strategy == "plan"
+        self._estimator = estimator
+
+    def _hypotheses(self, own: OwnState, range_sigma: float) -> Hypotheses | None:
+        """The ring bank's hypotheses relative to the observer (None once one filter runs)."""
+        bank = self.tracker.bank
+        if bank is None:
+            return None
+        x = bank.x
+        rel = np.column_stack([own.position[0] - x[:, 0], own.position[1] - x[:, 1]])
+        cfg = self._estimator
+        height = 0.0 if cfg.range_geometry == "horizontal" else -cfg.target_altitude - own.down
+        sigma = range_sigma if math.isfinite(range_sigma) else cfg.sigma_r
+        return Hypotheses(rel, x[:, 2:4].copy(), bank.weights, height, sigma)
 
     def reset(self) -> None:
         self.tracker.reset()
@@ -102,6 +117,7 @@ class Localiser:
             speed=self.guidance.speed,
             dt=dt,
             max_turn_rate=self.guidance.max_turn_rate,
+            hypotheses=self._hypotheses(own, est.range_sigma_m) if self._wants_hypotheses else None,
         )
         decision = self.strategy(problem)
         heading = wrap_angle(decision.heading)

@@ -31,7 +31,7 @@ _ARC_EPS = 1e-12
 # noise; 1e-6 keeps |r_{k+1}| ~ 1e-6 V Ts (J to ~1e-10) while losing <= ~5e-7 of the supremum.
 _DEGENERATE_STEP = 1e-6
 
-Family = Literal["tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open"]
+Family = Literal["tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open", "plan"]
 
 
 def wrap_angle(angle: float) -> float:

@@ -18,9 +18,23 @@ from rangeloc_mav.config import GuidanceConfig
 from rangeloc_mav.guidance.law import HeadingDecision, decide_heading, information_gain, wrap_angle
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class Hypotheses:
+    """The estimator's hypotheses while the start is still a ring (for `plan`): rel_pos (N, 2) =
+    observer - hypothesis (m), velocity (N, 2) m/s, weights (N,) summing to 1, height the observer's
+    height above the target (m, 0 in the plane), range_sigma the range noise (m)."""
+
+    rel_pos: np.ndarray
+    velocity: np.ndarray
+    weights: np.ndarray
+    height: float = 0.0
+    range_sigma: float = 1.0
+
+
 @dataclass(frozen=True, slots=True)
 class GuidanceProblem:
-    """The one-step problem: rel_pos = observer - target estimate (m, NED), target_step = v_t*dt."""
+    """The one-step problem: rel_pos = observer - target estimate (m, NED), target_step = v_t*dt;
+    `hypotheses` while the estimator still holds several (None otherwise)."""
 
     rel_pos: tuple[float, float]
     target_step: tuple[float, float]
@@ -28,6 +42,7 @@ class GuidanceProblem:
     speed: float
     dt: float
     max_turn_rate: float
+    hypotheses: Hypotheses | None = None
 
 
 HeadingStrategy = Callable[[GuidanceProblem], HeadingDecision]
@@ -101,4 +116,8 @@ def make_strategy(config: GuidanceConfig, rng: np.random.Generator | None = None
         from rangeloc_mav.guidance.band import make_band
 
         return make_band(config)
+    if config.strategy == "plan":
+        from rangeloc_mav.guidance.plan import make_plan
+
+        return make_plan(config)
     raise ValueError(f"unknown strategy {config.strategy!r}")

@@ -1,0 +1,95 @@
+"""`plan`: while the start is still a ring of hypotheses, fly what separates them; then `band`.
+
+A one-step law flies at the best hypothesis; while the ring bank still holds several, that is a
+guess, and flying at a wrong guess both fails to resolve it and may fly through the target. This
+strategy plans over the turn-rate limited motion instead (receding horizon, cf. Hoffmann & Tomlin,
+IEEE TAC 2010, mutual information over a particle set; here the mixture's spread of predicted
+ranges, its first-order stand-in):
+
+    (P1) primitives: TURN_RATES constant turn rates in [-w_max, w_max], held for HORIZON_S
+    (P2) each hypothesis i moves at its own velocity; the observer along the primitive at speed V:
+         r_i(t) = sqrt(|p_obs(t) - p_i(t)|^2 + h^2)      (the slant range, h the height above it)
+    (P3) score = sum over the horizon's samples of Var_w(r_i(t)) / (Var_w(r_i(t)) + sigma^2)
+         the weighted variance of the predicted ranges across hypotheses, against the range noise:
+         a primitive whose ranges tell the hypotheses apart by more than the noise scores ~1 per
+         sample, one they all agree on ~0 (the saturation keeps one huge separation from winning
+         over steady information)
+    (P4) primitives that bring the observer within CLEARANCE_M (3-D) of any hypothesis that still
+         has weight are excluded: it may be the target
+and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
+the mixture (or there is no bank: a prior start, a collapsed bank), it is `band` (docs/band.md).
+Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rangeloc_mav.config import GuidanceConfig
+from rangeloc_mav.guidance.band import BandStrategy
+from rangeloc_mav.guidance.law import HeadingDecision, information_gain, wrap_angle
+from rangeloc_mav.guidance.strategies import GuidanceProblem
+
+# 9 constant turn rates and 3 s ahead: the issue's measured hint (longer horizons did not add)
+TURN_RATES = 9
+HORIZON_S = 3.0
+SAMPLES = 12  # predicted ranges per primitive (every 0.25 s: 2-3 m apart, for the clearance)
+# the mixture counts as resolved (hand over to band) when one hypothesis holds this much weight
+DOMINANT_WEIGHT = 0.9
+# hypotheses below this weight do not constrain the clearance (the bank prunes at 1e-4)
+CLEARANCE_WEIGHT = 1e-3
+
+
+class PlanStrategy:
+    """The `plan` strategy: a stateful HeadingStrategy (its band fallback keeps hysteresis)."""
+
+    def __init__(self, config: GuidanceConfig, clearance_m: float = 5.0) -> None:
+        self.band = BandStrategy(config)
+        self.clearance_m = clearance_m
+        self.planned = 0  # decisions taken by the planner (not band), for tests and logs
+
+    def reset(self) -> None:
+        self.band.reset()
+        self.planned = 0
+
+    def __call__(self, p: GuidanceProblem) -> HeadingDecision:
+        hyp = p.hypotheses
+        if hyp is None or len(hyp.weights) < 2 or float(np.max(hyp.weights)) >= DOMINANT_WEIGHT:
+            return self.band(p)
+        self.planned += 1
+        w = hyp.weights / hyp.weights.sum()
+        rates = np.linspace(-p.max_turn_rate, p.max_turn_rate, TURN_RATES)  # (P1)
+        tau = np.arange(1, SAMPLES + 1) * (HORIZON_S / SAMPLES)  # (S,)
+        # heading along each primitive, integrated exactly for a constant turn rate
+        h0 = p.prev_heading
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wr = rates[:, None]
+            straight = np.abs(wr) < 1e-9
+            dn = np.where(straight, p.speed * tau * math.cos(h0),
+                          p.speed / wr * (np.sin(h0 + wr * tau) - math.sin(h0)))
+            de = np.where(straight, p.speed * tau * math.sin(h0),
+                          p.speed / wr * (math.cos(h0) - np.cos(h0 + wr * tau)))
+        # (P2) relative position of the observer to hypothesis i at each sample: (R, N, S)
+        rn = hyp.rel_pos[None, :, 0, None] + dn[:, None, :] - hyp.velocity[None, :, 0, None] * tau
+        re = hyp.rel_pos[None, :, 1, None] + de[:, None, :] - hyp.velocity[None, :, 1, None] * tau
+        r = np.sqrt(rn * rn + re * re + hyp.height * hyp.height)
+        mean = np.einsum("n,rns->rs", w, r)
+        var = np.einsum("n,rns->rs", w, (r - mean[:, None, :]) ** 2)
+        s2 = hyp.range_sigma**2
+        score = (var / (var + s2)).sum(axis=1)  # (P3)
+        live = w >= CLEARANCE_WEIGHT
+        if live.any():
+            too_close = (r[:, live, :] < self.clearance_m).any(axis=(1, 2))  # (P4)
+            if not too_close.all():
+                score = np.where(too_close, -np.inf, score)
+        best = int(np.argmax(score))
+        heading = wrap_angle(h0 + rates[best] * p.dt)
+        j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
+        limited = abs(rates[best]) >= p.max_turn_rate - 1e-12 and p.max_turn_rate > 0
+        return HeadingDecision(heading, j, "plan", limited)
+
+
+def make_plan(config: GuidanceConfig, clearance_m: float = 5.0) -> PlanStrategy:
+    return PlanStrategy(config, clearance_m)

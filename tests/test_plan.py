@@ -1,0 +1,66 @@
+"""`plan` (guidance/plan.py): fly what separates the ring's hypotheses, keep clear of them, then band."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rangeloc_sim.scenario import load_scenario
+
+from rangeloc_mav.config import GuidanceConfig
+from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
+from rangeloc_mav.guidance.band import BandStrategy
+from rangeloc_mav.guidance.law import wrap_angle
+from rangeloc_mav.guidance.plan import PlanStrategy
+from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses
+from rangeloc_mav.resources import config_file
+
+CFG = GuidanceConfig(strategy="plan", speed=8.0, max_turn_rate=0.5)
+
+
+def _problem(hyp: Hypotheses | None, prev: float = 0.0) -> GuidanceProblem:
+    rel = (float(hyp.rel_pos[0, 0]), float(hyp.rel_pos[0, 1])) if hyp is not None else (-30.0, -20.0)
+    return GuidanceProblem(rel, (0.0, 0.0), prev, 8.0, 0.1, 0.5, hyp)
+
+
+def test_mirror_pair_makes_it_turn() -> None:
+    """Two hypotheses mirrored across the observer's track (north): flying straight on keeps their
+    ranges equal forever; any turn tells them apart. The plan turns at the limit."""
+    hyp = Hypotheses(np.array([[-30.0, -25.0], [-30.0, 25.0]]), np.zeros((2, 2)), np.array([0.5, 0.5]))
+    d = PlanStrategy(CFG)(_problem(hyp))
+    assert d.family == "plan"
+    assert abs(wrap_angle(d.heading)) == pytest.approx(0.5 * 0.1)  # the turn limit over one step
+
+
+def test_clearance_excludes_the_primitive_that_flies_into_a_hypothesis() -> None:
+    """A hypothesis 20 m dead ahead (and one off to the side): the straight primitive would pass
+    through it within 3 s at 8 m/s, the hardest turn (radius 16 m) passes 9.6 m from it; primitives
+    within 5 m are excluded whatever they score."""
+    hyp = Hypotheses(np.array([[-20.0, 0.0], [-40.0, 30.0]]), np.zeros((2, 2)), np.array([0.6, 0.4]))
+    plan = PlanStrategy(CFG, clearance_m=5.0)
+    d = plan(_problem(hyp))
+    # follow the chosen constant turn rate for 3 s: never within 5 m of the hypothesis ahead
+    rate = wrap_angle(d.heading) / 0.1
+    h, pos, closest = 0.0, np.zeros(2), math.inf
+    for _ in range(30):
+        h += rate * 0.1
+        pos = pos + 0.8 * np.array([math.cos(h), math.sin(h)])
+        closest = min(closest, float(np.hypot(*(pos - np.array([20.0, 0.0])))))
+    assert closest >= 5.0, closest
+
+
+def test_without_hypotheses_it_is_band() -> None:
+    p = _problem(None)
+    assert PlanStrategy(CFG)(p) == BandStrategy(CFG)(p)
+    dominant = Hypotheses(np.array([[-30.0, -20.0], [-30.0, 20.0]]), np.zeros((2, 2)), np.array([0.95, 0.05]))
+    assert PlanStrategy(CFG)(_problem(dominant)) == BandStrategy(CFG)(_problem(dominant))
+
+
+def test_closed_loop_ring_start_plans_then_bands_within_the_turn_limit() -> None:
+    sc = load_scenario(config_file("scenarios", "ring-start.yaml"))
+    rec = run_closed_loop(sc, "plan", run_seed(0, 0), record_problems=True)
+    families = [d.family for _, d in rec.problems]
+    assert "plan" in families[:50] and "plan" not in families[-50:]  # planned at the start, not at the end
+    assert np.max(np.abs(rec.turn_rate)) <= 1.0 + 1e-9
+    assert rec.error_m[-1] < 3.0
