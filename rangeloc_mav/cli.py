@@ -13,10 +13,12 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("rangeloc_mav.service.main", "run the guidance service against an autopilot"),
-    "demo": ("rangeloc_mav.service.demo", "fly the service against the SITL stub and summarise"),
+    "demo": ("rangeloc_mav.evaluation.demo", "fly the service against the SITL stub and summarise"),
     "sitl": ("rangeloc_mav.sitl_command", "run the SITL stub (a simulated PX4/ArduPilot vehicle)"),
     "simulate": ("rangeloc_mav.evaluation.simulate_command", "offline closed-loop Monte Carlo"),
     "compare": ("rangeloc_mav.evaluation.compare_command", "all strategies on one scenario, a table"),
+    "campaign": ("rangeloc_mav.evaluation.campaign_command",
+                 "strategies over many random geometries of your vehicle (a spec)"),
     "plot": ("rangeloc_mav.evaluation.tlog_plot", "plot a flight from its tlog"),
     "replay": ("rangeloc_mav.evaluation.replay", "re-run the estimator on a tlog's ranges"),
     "bench": ("rangeloc_mav.evaluation.bench", "performance figures, measured side by side"),

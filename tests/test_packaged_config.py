@@ -1,7 +1,7 @@
-"""config/ as package data (`rangeloc_mav._config`): what install-service, demo and bench read.
+"""config/ as package data (`rangeloc_mav._config`): what install-service, demo, bench and campaign read.
 
 pyproject.toml installs config/ as the package rangeloc_mav._config, so a wheel carries the unit
-template, the example config and the scenarios. These tests check that the lookups go through
+template, the example config, the scenarios and the campaigns. These tests check that the lookups go through
 importlib.resources (not a path relative to the source tree), that the packaged unit is byte for
 byte config/rangeloc-mav.service, and (slow) that a wheel built from this tree contains it and
 that install-service works from the unpacked wheel, where no config/ directory exists.
@@ -21,9 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from rangeloc_mav.evaluation import bench
+from rangeloc_mav.evaluation import bench, campaign_command, demo
 from rangeloc_mav.resources import CONFIG_PACKAGE, config_file
-from rangeloc_mav.service import demo
 from rangeloc_mav.service.install import SERVICE_NAME, default_unit_source
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,7 +55,9 @@ def test_default_lookups_go_through_importlib_resources() -> None:
     scenario, example = root.joinpath("scenarios", "ring-start.yaml"), root.joinpath("rangeloc-mav.yaml")
     assert (Path(str(scenario)), Path(str(example))) == (demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG)
     assert Path(str(root.joinpath("scenarios", "paper.yaml"))) == bench.PAPER_SCENARIO
-    for path in (default_unit_source(), demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG, bench.PAPER_SCENARIO):
+    assert Path(str(root.joinpath("campaigns", "multicopter.yaml"))) == campaign_command.DEFAULT_SPEC
+    for path in (default_unit_source(), demo.DEFAULT_SCENARIO, demo.DEFAULT_CONFIG, bench.PAPER_SCENARIO,
+                 campaign_command.DEFAULT_SPEC):
         assert path.is_file(), path
 
 
@@ -65,6 +66,7 @@ def test_every_config_file_is_reachable_as_a_resource() -> None:
         p.relative_to(CONFIG_DIR) for p in CONFIG_DIR.rglob("*") if p.suffix in (".service", ".yaml")
     )
     assert Path(SERVICE_NAME) in shipped and Path("scenarios", "paper.yaml") in shipped
+    assert Path("campaigns", "multicopter.yaml") in shipped
     for rel in shipped:
         assert config_file(*rel.parts).read_bytes() == (CONFIG_DIR / rel).read_bytes(), rel
 
@@ -134,7 +136,7 @@ def test_built_wheel_ships_the_unit_and_install_service_finds_it(tmp_path: Path)
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
         assert z.read(f"rangeloc_mav/_config/{SERVICE_NAME}") == UNIT.read_bytes()
-        for rel in ("rangeloc-mav.yaml", "scenarios/paper.yaml"):
+        for rel in ("rangeloc-mav.yaml", "scenarios/paper.yaml", "campaigns/multicopter.yaml"):
             assert z.read(f"rangeloc_mav/_config/{rel}") == (CONFIG_DIR / rel).read_bytes()
         assert not any(n.startswith("config/") for n in names)
         site = tmp_path / "site"

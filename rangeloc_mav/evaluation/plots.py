@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from rangeloc_mav.evaluation.campaign import CampaignResult
     from rangeloc_mav.evaluation.closed_loop import MonteCarloResult
 
 DPI = 90  # small PNGs (< 150 KB) that still read well in a README
@@ -118,3 +119,24 @@ def write_run_figures(
         turn_rate(res, directory / f"{stem}_turn_rate.png"),
         rmse(all_results, directory / rmse_name, highlight=res.strategy),
     ]
+
+
+def campaign_within(res: CampaignResult, directory: Path) -> Path:
+    """A campaign: the share of runs within `report.within` m against time, one line per strategy."""
+    plt = _pyplot()
+    spec, rep = res.spec, res.spec.report
+    directory.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name in res.strategies:
+        ax.plot(res.time_s, 100.0 * res.summary(name).within_series, lw=1.4, label=name)
+    for t in spec.checkpoints:
+        ax.axvline(t, color="0.6", lw=0.7, ls=":")
+    ax.set_ylim(-2, 102)
+    ax.set_xlim(0, spec.duration)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(f"runs within {rep.within:g} m (%)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    name = spec.name or "campaign"
+    ax.set_title(f"{name}: {len(res.geometries)} geometries x {res.runs} runs, seed {res.seed}")
+    return _save(fig, directory / f"{name}_within_{rep.within:g}m.png")

@@ -7,10 +7,13 @@ The stub gets two links: one to the service (listening on udpin:127.0.0.1:P) and
 process, which acts as the ground station (system 255) and engages the way a pilot would:
 PX4: DO_SET_MODE OFFBOARD (refused until the service streams its hold setpoints), then arm;
 ArduPilot: GUIDED, arm and take off at once. The service itself runs its default
-`engagement: wait_for_pilot`. The scenario (default: the paper's, config/scenarios/paper.yaml)
-supplies the vehicle limits: its `guidance` section (speed, turn rate, period) and observer
+`engagement: wait_for_pilot`. The scenario (default: config/scenarios/ring-start.yaml, slant ranges
+from 15 m) supplies the vehicle limits: its `guidance` section (speed, turn rate, period) and observer
 altitude override the service config, so the law flies what the simulated vehicle can do.
 The estimator starts from ranges alone (`init: ring`): the service has no prior on the target.
+
+A tool, not part of the service: it lives beside the other tools (evaluation/) because it starts the
+stub (rangeloc_sim) and plots (tlog_plot); service/ and mavlink/ import neither.
 """
 
 from __future__ import annotations
