@@ -20,7 +20,10 @@ class PoseHistory:
     over 0.2 s the difference is centimetres and a stale velocity cannot run away);
     further away, or across a gap longer than max_gap_s, it returns None.
     A sample older than the newest (the autopilot rebooted and time_boot_ms restarted)
-    clears the history first. A sample with the same time as the newest replaces it.
+    clears the history first, and so does `add(s, reset=True)`: the autopilot moved its local
+    origin (an EKF reset, MessageFilter's accepted position jump), so the samples before it are
+    in another frame and must never be interpolated with the new ones. `resets` counts both.
+    A sample with the same time as the newest replaces it.
     """
 
     def __init__(
@@ -45,10 +48,11 @@ class PoseHistory:
         self._samples.clear()
         self._times.clear()
 
-    def add(self, s: PositionSample) -> None:
+    def add(self, s: PositionSample, reset: bool = False) -> None:
+        """Append s; reset (PositionEvent.reset): s starts a new frame, forget the samples before it."""
         if self._times:
             last = self._times[-1]
-            if s.time_s < last:
+            if reset or s.time_s < last:
                 self.resets += 1
                 self.clear()
             elif s.time_s == last:

@@ -35,7 +35,7 @@ def paper():
 
 @pytest.fixture(scope="module")
 def analytic_mc(paper):
-    # 20 runs: 0.5 s, enough for a stable RMSE at 10 s (100 runs: 0.76 m; PCRLB 0.50 m)
+    # 20 runs, about 1 s: enough for the per-run properties below (the accuracy goal takes 100 runs)
     return run_monte_carlo(paper, "analytic", runs=20, seed=0, keep_records=True)
 
 
@@ -64,19 +64,35 @@ def test_no_collision(analytic_mc) -> None:
     assert analytic_mc.min_range_m > 10.0
 
 
-def test_rmse_at_10s_under_bound(analytic_mc, paper) -> None:
-    """Stated bound: analytic RMSE at 10 s <= 2 x PCRLB (measured: 1.52x over 100 runs, 1.54x here).
+@pytest.fixture(scope="module")
+def analytic_mc100(paper):
+    # the README's comparison: 100 runs, seed 0 (about 6 s)
+    return run_monte_carlo(paper, "analytic", runs=100, seed=0)
+
+
+GOAL_RATIO = 1.25  # the README's headline goal: analytic RMSE at 10 s <= 1.25 x PCRLB (100 runs, seed 0)
+
+
+def test_rmse_at_10s_meets_the_goal(analytic_mc100, paper) -> None:
+    """The README's goal, on the README's runs: analytic RMSE at 10 s <= 1.25 x PCRLB over 100 runs,
+    seed 0 (`rangeloc-mav compare --runs 100 --seed 0` prints the same figure). 20 runs are not enough
+    for it: on the 20 of the fixture above the ratio is about 1.3, seed-to-seed spread, not a defect.
 
     The ratio alone would let a bad strategy pass (straight flight has a huge PCRLB too), so the
-    absolute figure is held to 2 x the analytic PCRLB as well, and straight flight must fail it.
-    """
-    rmse, bound = analytic_mc.rmse_at(10.0), analytic_mc.pcrlb_at(10.0)
-    assert analytic_mc.pcrlb_kind == "exact"  # paper.yaml's target is truly constant-velocity
+    absolute figure is held to the analytic PCRLB as well, and straight flight must fail it; and the
+    goal is the estimator's (README), so a plain first-order EKF without the batch start (about 1.6x)
+    must fail it too."""
+    rmse, bound = analytic_mc100.rmse_at(10.0), analytic_mc100.pcrlb_at(10.0)
+    print(f"RMSE at 10 s {rmse:.3f} m, PCRLB {bound:.3f} m, ratio {rmse / bound:.3f} (goal <= {GOAL_RATIO})")
+    assert analytic_mc100.pcrlb_kind == "exact"  # paper.yaml's target is truly constant-velocity
     assert 0.3 < bound < 0.8
     assert rmse >= 0.9 * bound  # a bound: an RMSE far below it means the bound is wrong
-    assert rmse <= 2.0 * bound, f"RMSE {rmse:.3f} m > 2 x PCRLB {bound:.3f} m"
+    assert rmse <= GOAL_RATIO * bound, f"RMSE {rmse:.3f} m > {GOAL_RATIO} x PCRLB {bound:.3f} m"
     straight = run_monte_carlo(paper, "straight", runs=5, seed=0)
-    assert straight.rmse_at(10.0) > 2.0 * bound  # the test can tell a bad strategy
+    assert straight.rmse_at(10.0) > GOAL_RATIO * bound  # the test can tell a bad strategy
+    plain_est = {**paper.estimator, "second_order": False, "batch_window": 0.0}
+    plain = run_monte_carlo(dataclasses.replace(paper, estimator=plain_est), "analytic", runs=100, seed=0)
+    assert plain.rmse_at(10.0) > GOAL_RATIO * plain.pcrlb_at(10.0)  # ... and a worse estimator
 
 
 def test_law_matches_pso_at_every_step(paper) -> None:

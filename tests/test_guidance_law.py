@@ -98,11 +98,21 @@ near_pi = st.one_of(
 prev_headings = st.one_of(near_pi, st.floats(-PI, PI), st.floats(-10.0, 10.0))
 
 
+def log_uniform(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: 10.0**e)
+
+
 @st.composite
-def geometries(draw, rates):
-    r = draw(ranges)
+def geometries(draw, rates, free_range: bool = False):
+    """One guidance problem. The range is drawn relative to the observer's step s = V Ts, from 0.03 s
+    to 30,000 s (log-uniform; offset so that hypothesis's favourite exponent 0 does not pile examples
+    on |r| = V Ts exactly, a measure-zero case of its own below, test_degenerate_next_range_zero).
+    free_range: 0.1 m .. 1 km whatever the step (r/s up to 5e5: J down to 1e-12, where no test can
+    tell one heading from another; checked, not counted as coverage)."""
     speed, dt = draw(speeds), draw(dts)
-    step = draw(step_ratios) * speed * dt
+    s = speed * dt
+    r = draw(ranges) if free_range else s * 10.0 ** (draw(st.floats(-1.5, 4.5)) + 0.0123)
+    step = draw(step_ratios) * s
     return (
         _polar(r, draw(angles)),
         _polar(step, draw(angles)),
@@ -113,7 +123,25 @@ def geometries(draw, rates):
     )
 
 
-def _check_against_oracle(g) -> None:
+# The J loss the law is held to: relative, 1e-9 of the best J, never finer than 1e-12 in absolute
+# terms (1e-9 x 1e-3), which is the law's own tie tolerance (law._TIE_TOL: candidates closer than that
+# are a tie, and the one nearer prev wins). An absolute 1e-9 would pass any heading wherever the best J
+# is itself below 1e-9.
+REL_LOSS = 1e-9
+J_FLOOR = 1e-3
+
+
+def tolerance(j_best: float) -> float:
+    return REL_LOSS * max(j_best, J_FLOOR)
+
+
+def _arc(g) -> tuple[float, float]:
+    half = g[5] * g[4]
+    return (-PI, PI) if half >= PI else (-half, half)
+
+
+def _check_against_oracle(g) -> tuple[float, float]:
+    """The law on one geometry against the dense oracle; (best J, worst J on the arc)."""
     rel, tstep, prev, speed, dt, rate = g
     h = optimal_heading(rel, tstep, prev, speed, dt, rate)
     assert type(h) is float
@@ -123,33 +151,107 @@ def _check_against_oracle(g) -> None:
         assert abs(math.remainder(h - prev, 2.0 * PI)) <= half + 1e-12
     j_law = float(_j_bearing(h, rel, tstep, speed * dt))
     j_ref = dense_max_j(rel, tstep, prev, speed, dt, rate)
-    assert j_ref - j_law <= 1e-9, (j_ref, j_law)
+    assert j_ref - j_law <= tolerance(j_ref), (j_ref, j_law, (j_ref - j_law) / max(j_ref, J_FLOOR))
+    lo, hi = _arc(g)
+    j_worst = float(_j_bearing(prev + np.linspace(lo, hi, GRID), rel, tstep, speed * dt).min())
+    return j_ref, j_worst
 
 
-# 10,000 geometries in all, split by turn-rate regime so each regime is covered on its own.
+# ---------------------------------------------------------------- mutants the property test must reject
+def worst_heading(g) -> float:
+    """Mutant: the heading of least J on the arc (the law's comparison turned round)."""
+    rel, tstep, prev, speed, dt, _rate = g
+    lo, hi = _arc(g)
+    off = np.linspace(lo, hi, GRID)
+    return float(prev + off[int(np.argmin(_j_bearing(prev + off, rel, tstep, speed * dt)))])
+
+
+def coarse_heading(g, ends: bool = False) -> float:
+    """Mutant: the best of 9 headings spread over the arc (cell centres; ends=True: np.linspace over the
+    arc, ends included, which is right wherever the optimum is an arc end, i.e. on turn-limited steps)."""
+    rel, tstep, prev, speed, dt, _rate = g
+    lo, hi = _arc(g)
+    off = np.linspace(lo, hi, 9) if ends else lo + (np.arange(9) + 0.5) * (hi - lo) / 9
+    return float(prev + off[int(np.argmax(_j_bearing(prev + off, rel, tstep, speed * dt)))])
+
+
+def fails(g, j_best: float, heading: float) -> bool:
+    return j_best - float(_j_bearing(heading, g[0], g[1], g[3] * g[4])) > tolerance(j_best)
+
+
+def run_regime(rates, examples: int, free_range: bool = False) -> list[tuple[tuple, float, float]]:
+    """The law against the oracle on `examples` hypothesis geometries (deterministic; a failing one is
+    shrunk and reported as usual); returns (geometry, best J, worst J) of each."""
+    seen: list[tuple[tuple, float, float]] = []
+
+    @settings(max_examples=examples, deadline=None, derandomize=True, database=None)
+    @given(geometries(rates, free_range))
+    def one(g) -> None:
+        seen.append((g, *_check_against_oracle(g)))
+
+    one()
+    return seen
+
+
+def counted(seen) -> list[tuple[tuple, float, float]]:
+    """The examples that count as coverage: some heading on the arc loses more than 1,000 times the
+    tolerance, so a law that is wrong by a thousandth of the arc's J range is caught there. A zero turn
+    rate (one candidate), a sliver of arc, or J below the tie floor everywhere can tell no law from
+    another: such examples are checked but not counted."""
+    return [(g, jb, jw) for g, jb, jw in seen if jb - jw > 1e3 * tolerance(jb)]
+
+
+# 10,000 counted geometries in all (at least 3,334 per turn-rate regime, each regime on its own), and
+# on the same geometries both mutants must fail on at least 99 % of them.
+REGIMES = {
+    "small": (log_uniform(1e-3, 0.5), 4_300),  # half-arc from 1e-5 rad: the turn limit binds
+    "large": (log_uniform(0.5, 40.0), 3_500),
+    "unlimited": (st.just(math.inf), 3_400),
+}
+PER_REGIME = 3_334
+
+
+@pytest.mark.parametrize("regime", list(REGIMES))
+def test_law_matches_dense_search_and_mutants_do_not(regime: str) -> None:
+    rates, examples = REGIMES[regime]
+    seen = run_regime(rates, examples)
+    cov = counted(seen)
+    worst = sum(fails(g, jb, worst_heading(g)) for g, jb, _ in cov) / len(cov)
+    coarse = sum(fails(g, jb, coarse_heading(g)) for g, jb, _ in cov) / len(cov)
+    interior = [(g, jb) for g, jb, _ in cov if not decide_heading(*g).turn_limited]
+    ends_fail = sum(fails(g, jb, coarse_heading(g, ends=True)) for g, jb in interior)
+    coarse_ends = ends_fail / max(len(interior), 1)
+    print(f"{regime}: {len(seen)} geometries, {len(cov)} counted; the worst-heading mutant fails "
+          f"{worst:.2%}, the 9-point search {coarse:.2%} (ends included: {coarse_ends:.2%} of the "
+          f"{len(interior)} with an interior optimum; it is right on turn-limited ones)")
+    assert len(cov) >= PER_REGIME, (len(seen), len(cov))
+    assert worst >= 0.99 and coarse >= 0.99, (worst, coarse)
+    assert not interior or coarse_ends >= 0.85, coarse_ends
+
+
 @settings(max_examples=1_000, deadline=None, derandomize=True)
 @given(geometries(st.just(0.0)))
 def test_zero_turn_rate_keeps_heading(g) -> None:
+    """One candidate: checked, not counted as coverage."""
     _check_against_oracle(g)
     assert optimal_heading(*g) == wrap_angle(g[2])
 
 
-@settings(max_examples=3_000, deadline=None, derandomize=True)
-@given(geometries(st.floats(1e-6, 0.5)))
-def test_small_turn_rate_matches_dense_search(g) -> None:
-    _check_against_oracle(g)
+def test_far_geometries_hold_the_bound() -> None:
+    """Ranges 0.1 m .. 1 km whatever the step (the distribution before the relative one), where J can be
+    1e-12 and below: the bound holds; not counted as coverage."""
+    for rates in (log_uniform(1e-6, 0.5), st.just(math.inf)):
+        assert len(run_regime(rates, 300, free_range=True)) == 300
 
 
-@settings(max_examples=3_000, deadline=None, derandomize=True)
-@given(geometries(st.floats(0.5, 40.0)))
-def test_large_turn_rate_matches_dense_search(g) -> None:
-    _check_against_oracle(g)
-
-
-@settings(max_examples=3_000, deadline=None, derandomize=True)
-@given(geometries(st.just(math.inf)))
-def test_unlimited_turn_rate_matches_dense_search(g) -> None:
-    _check_against_oracle(g)
+def test_the_mutants_fail_where_the_old_absolute_check_let_them_pass() -> None:
+    """A geometry with J below 2e-10 everywhere (3 km away, 0.1 m steps): the old absolute 1e-9 check
+    passed the worst heading here; the relative one rejects it, and the law still passes."""
+    g = ((3000.0, 0.0), (0.0, 0.0), 0.3, 1.0, 0.1, 1.0)
+    j_best, _ = _check_against_oracle(g)
+    assert j_best < 1e-9
+    assert fails(g, j_best, worst_heading(g)) and fails(g, j_best, coarse_heading(g))
+    assert not fails(g, j_best, optimal_heading(*g))
 
 
 def test_oracle_catches_a_wrong_heading() -> None:

@@ -33,6 +33,7 @@ from rangeloc_mav.mavlink.tlog import (
     read_tlog,
     tlog_name,
 )
+from tests.tools import require_tool
 
 T0 = 1_797_200_000.0  # a fixed wall clock for names and stamps
 
@@ -94,8 +95,8 @@ def test_mavlogdump_reads_it(tmp_path: Path) -> None:
     write_sample(w)
     w.close()
     tool = Path(sys.executable).parent / "mavlogdump.py"
-    if not tool.exists():
-        pytest.skip("mavlogdump.py is not installed next to this Python")
+    require_tool(tool.exists(), "mavlogdump.py (pymavlink's tlog reader)",
+                 "pymavlink installs it next to Python")
     out = subprocess.run(
         [sys.executable, str(tool), "--show-source", str(w.path)], capture_output=True, text=True, timeout=60
     )

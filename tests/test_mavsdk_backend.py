@@ -1,6 +1,6 @@
 """The service over MAVSDK (backend: mavsdk): the issue-6 end-to-end checks against the real stub.
 
-Each flight is `rangeloc_mav.service.demo.fly` (stub and service as two processes over UDP loopback,
+Each flight is `rangeloc_mav.evaluation.demo.fly` (stub and service as two processes over UDP loopback,
 a pilot client on a second stub link) with `backend: mavsdk`; the demo's `finally` stops both
 processes (SIGTERM, then SIGKILL) and pytest-timeout bounds each test.
 """
@@ -13,16 +13,16 @@ import math
 from pathlib import Path
 from typing import Any
 
+import mavsdk.asyncio  # noqa: F401  (a hard dependency: imported, never skipped)
 import pytest
 import yaml
 from pymavlink import mavutil
 
 from rangeloc_mav.config import AppConfig, ConfigError, from_mapping
+from rangeloc_mav.evaluation import demo
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
-from rangeloc_mav.service import demo
-
-pytest.importorskip("mavsdk.asyncio")
+from tests.timing import ExitTiming, recording_stop_process
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "config" / "scenarios" / "ring-start.yaml"  # the real geometry: 15 m up, slant ranges
@@ -37,9 +37,12 @@ def fly(tmp: Path, autopilot: str, *, scenario: Path = PAPER, duration: float = 
         json=True, scenario=str(scenario), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True,
         backend="mavsdk", config_overrides={},  # the demo flag under test (--backend mavsdk)
     )
-    result = demo.fly(args)
+    timings: list[ExitTiming] = []
+    with pytest.MonkeyPatch.context() as mp:  # a generous stop: a busy machine must not turn into SIGKILL
+        mp.setattr(demo, "stop_process", recording_stop_process(timings))
+        result = demo.fly(args)
     assert result["outcome"] == "flown", Path(result["service_log"]).read_text()[-3000:]
-    assert result["service_exit_code"] == 0, Path(result["service_log"]).read_text()[-3000:]
+    assert result["service_exit_code"] == 0, (timings, Path(result["service_log"]).read_text()[-3000:])
     return result
 
 

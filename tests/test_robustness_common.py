@@ -33,9 +33,9 @@ import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from rangeloc_sim.testing import StubProcess, free_udp_port
 
+from rangeloc_mav.evaluation.demo import DEFAULT_CONFIG, service_config
 from rangeloc_mav.mavlink.tlog import LINK_SENT, TlogRecord, read_tlog
 from rangeloc_mav.mavlink.transport import RCVBUF_BYTES
-from rangeloc_mav.service.demo import DEFAULT_CONFIG, service_config
 
 __all__ = ["REPO", "FakeAutopilot", "ServiceProcess", "StubProcess", "UdpRelay", "flight_config",
            "free_udp_port", "kernel_rcvbuf", "sent_setpoints", "tlog_records", "truth_rows",

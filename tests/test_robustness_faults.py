@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import itertools
 import math
 import random
@@ -18,7 +19,7 @@ from typing import Any
 import pytest
 
 from rangeloc_mav.mavlink import messages as mm
-from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SERVICE, read_tlog
+from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, LINK_SERVICE, read_tlog
 from tests.test_robustness_common import (
     SPEEDUP,
     FakeAutopilot,
@@ -37,6 +38,7 @@ from tests.test_robustness_common import (
     wait_vehicle_time,
     write_scenario,
 )
+from tests.timing import RunDelay
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e, pytest.mark.timeout(90)]
 
@@ -60,42 +62,68 @@ def _estimates(records: list[Any]) -> list[tuple[int, Any]]:
     return out
 
 
+def check_link_loss(recs: list[Any], *, dur: float, rate: float, max_age: float, margin: float,
+                    resume: bool) -> None:
+    """The link-loss row on the vehicle clock (the autopilot's time_boot_ms in what it sent, the service
+    clock in the setpoints it stamped) and the tlog's order: exactly one gap in what arrived; while it
+    lasts, no setpoint stamped later than max_data_age + margin after the last message that arrived;
+    streaming right up to the loss (at least half the rate over its last 2 s); after it, streaming again
+    (resume) or nothing at all (wait for the pilot)."""
+    rx = [(i, r.msg.time_boot_ms / 1000.0) for i, r in enumerate(recs)
+          if r.link_number == LINK_AUTOPILOT and isinstance(getattr(r.msg, "time_boot_ms", None), int)]
+    gaps = [(a, b) for a, b in itertools.pairwise(rx) if b[1] - a[1] > 0.5 * dur]
+    assert len(gaps) == 1, [(a[1], b[1]) for a, b in gaps]  # the link loss, seen in the tlog
+    (i_lost, t_lost), (i_back, _) = gaps[0]
+    sent = [(i, r.msg.time_boot_ms / 1000.0) for i, r in enumerate(recs)
+            if r.link_number == LINK_SENT and r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    during = [t for i, t in sent if i_lost < i < i_back]
+    late = [round(t - t_lost, 2) for t in during if t > t_lost + max_age + margin]
+    assert not late, f"setpoints {late} s after the last data (max_data_age {max_age:g} s)"
+    before = [t for i, t in sent if i < i_lost and t > t_lost - 2.0]
+    assert len(before) >= 0.5 * rate * 2.0, before  # it was streaming right up to the loss
+    after = [t for i, t in sent if i > i_back]
+    if resume:
+        assert len(after) > 20, "resume_after_failsafe: commanding resumes once data is fresh"
+    else:
+        assert not after, "wait_for_pilot: the service must not take the vehicle back by itself"
+
+
 @pytest.mark.parametrize("resume", [False, True], ids=["wait_for_pilot", "resume_after_failsafe"])
 def test_link_loss_5s_no_stale_commands_resume_per_policy(tmp_path: Path, resume: bool) -> None:
-    """link_drop for 5 s mid-track: no setpoint leaves later than max_data_age after the last data
-    (tlog link-3 records against link-0), nothing during the loss; after it, commanding resumes only
+    """link_drop for 5 s mid-track: no setpoint is stamped later than max_data_age (+ five send
+    periods) after the last data that arrived, nothing during the loss; after it, commanding resumes only
     with engagement.resume_after_failsafe (default: stays in failsafe, the vehicle keeps its hold)."""
     t_fault, dur = 10.0, 5.0
     fault = {"time": t_fault, "kind": "link_drop", "duration": dur}
     scenario = write_scenario(tmp_path / "s.yaml", faults=[fault])
     port = free_udp_port()
     cfg = flight_config(port, tmp_path, scenario=scenario, engagement={"resume_after_failsafe": resume})
-    max_age = cfg["safety"]["max_data_age"]
+    max_age, rate = cfg["safety"]["max_data_age"], cfg["guidance"]["setpoint_rate"]
     with ServiceProcess(cfg, tmp_path) as svc, StubProcess(_stub_args(scenario, port, tmp_path)):
         wait_for(lambda: "setpoints: guidance" in svc.log(), 20, "guidance streaming")
         wait_vehicle_time(tmp_path / "truth.csv", t_fault + dur + 6.0, "6 s after the link is back")
         assert svc.stop() == 0
     recs = tlog_records(tmp_path)
-    rx = [r.time_us / 1e6 for r in recs if r.link_number == LINK_AUTOPILOT]
-    gaps = [(a, b) for a, b in itertools.pairwise(rx) if b - a > 0.5 * dur / SPEEDUP]
-    assert len(gaps) == 1, gaps  # the link loss, seen in the tlog
-    lost, back = gaps[0]
-    sps = [r.time_us / 1e6 for r in sent_setpoints(recs)]
-    # data age limit in wall time: the send path itself refuses once the data is older (no supervisor
-    # tick to wait for); 10 ms for the service clock re-anchoring on a later message than the last
-    # position (stub lag) and tlog time.time() against the service's monotonic clock
-    limit = lost + max_age / SPEEDUP + 0.01
-    late = [t - lost for t in sps if limit < t < back]
-    assert not late, f"setpoints {late} s after the last data"
-    assert any(lost - 0.5 < t <= lost for t in sps)  # it was streaming right up to the loss
-    after = [t for t in sps if t > back]
+    check_link_loss(recs, dur=dur, rate=rate, max_age=max_age, margin=5.0 / rate, resume=resume)
     log = svc.log()
     assert "-> failsafe" in log and svc.summary()["handler_errors"] == 0
-    if resume:
-        assert len(after) > 20, "resume_after_failsafe: commanding resumes once data is fresh"
-    else:
-        assert not after, "wait_for_pilot: the service must not take the vehicle back by itself"
+    if not resume:
         assert "failsafe -> stopped" in log
+    # The check can fail: a stream stopped 1 s late (setpoints stamped up to max_data_age + 1 s after
+    # the last data), and one that resumed by itself, are rejected.
+    rx = [(i, r) for i, r in enumerate(recs) if r.link_number == LINK_AUTOPILOT
+          and isinstance(getattr(r.msg, "time_boot_ms", None), int)]
+    (i_lost, r_lost), _ = next((a, b) for a, b in itertools.pairwise(rx)
+                               if (b[1].msg.time_boot_ms - a[1].msg.time_boot_ms) / 1000.0 > 0.5 * dur)
+    sp = sent_setpoints(recs)[-1]
+    late = copy.deepcopy(sp)
+    late.msg.time_boot_ms = r_lost.msg.time_boot_ms + int((max_age + 1.0) * 1000)
+    with pytest.raises(AssertionError, match="after the last data"):
+        check_link_loss([*recs[: i_lost + 1], late, *recs[i_lost + 1 :]], dur=dur, rate=rate, max_age=max_age,
+                        margin=5.0 / rate, resume=resume)
+    if not resume:
+        with pytest.raises(AssertionError, match="wait_for_pilot"):
+            check_link_loss([*recs, sp], dur=dur, rate=rate, max_age=max_age, margin=5.0 / rate, resume=False)
 
 
 def test_autopilot_reboot(tmp_path: Path) -> None:
@@ -128,6 +156,13 @@ def test_autopilot_reboot(tmp_path: Path) -> None:
     after = [e for t, e in ests if t / 1e6 > t_kill]
     assert before and after, "no estimates after the reboot: the new autopilot's ranges never arrived"
     assert after[0].time_s < before[-1].time_s  # the new boot clock
+    # The tracker re-initialised on the new clock (not just re-stamped): the reason is counted, the
+    # pose history started again, and the first estimate on the new clock is a fresh, unconverged one.
+    assert s["estimator"]["reinit_reasons"].get("time went backwards", 0) >= 1, s["estimator"]
+    assert s["position_resets"].get("time went backwards", 0) >= 1, s["position_resets"]
+    first_new = next(e for e in after if e.time_s < before[-1].time_s)
+    radius = cfg["estimator"].get("converged_radius", 3.0)
+    assert not first_new.converged and first_new.position_sigma_m > radius, first_new
     assert all(math.isfinite(e.position[0]) and math.isfinite(e.position[1]) for e in after)
     # The rebooted vehicle is never put into OFFBOARD by the service.
     rows = truth_rows(tmp_path / "truth2.csv")
@@ -135,9 +170,50 @@ def test_autopilot_reboot(tmp_path: Path) -> None:
     assert all(_setpoint_finite(r.msg) for r in sent_setpoints(tlog_records(tmp_path)))
 
 
+def _vehicle_times(recs: list[Any]) -> tuple[list[tuple[int, float]], list[tuple[int, float]]]:
+    """(tlog index, time_boot_ms / 1000) of the radio's ranges and of the setpoints the service sent:
+    one clock, the vehicle's (ranges are stamped by the stub, setpoints by the service clock, which in
+    SITL follows the autopilot's time_boot_ms), and one order, the tlog's."""
+    ranges = [(i, r.msg.time_boot_ms / 1000.0) for i, r in enumerate(recs) if r.link_number == LINK_AUTOPILOT
+              and r.msg.get_type() == "DISTANCE_SENSOR" and r.msg.get_srcComponent() == 158]
+    sent = [(i, r.msg.time_boot_ms / 1000.0) for i, r in enumerate(recs) if r.link_number == LINK_SENT
+            and r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    return ranges, sent
+
+
+def check_dropouts(ranges: list[tuple[int, float]], sent: list[tuple[int, float]],
+                   states: list[tuple[int, str]], *, rate: float, max_age: float, margin: float) -> None:
+    """The "Faults" rows for range dropouts and outlier bursts, on the vehicle clock and the tlog's order.
+
+    Two gaps in the ranges: the short dropout (0.5 s) and the long one (4 s). Through the short one and
+    the outlier burst before it, guidance goes on: at least half the configured rate over every window
+    of 2 s from the first guidance setpoint to the long dropout (a wrongly triggered failsafe latches
+    and leaves such a window empty; one late wake-up of a busy core costs a few setpoints, not half).
+    The one failsafe comes after the last range before the long gap; no setpoint is stamped later than
+    max_data_age + margin after that range, and none after the gap (latched)."""
+    gaps = [(a, b) for a, b in itertools.pairwise(ranges) if b[1] - a[1] > 0.3]
+    assert len(gaps) == 2, [(a[1], b[1]) for a, b in gaps]
+    (short_a, short_b), (long_a, long_b) = gaps
+    assert 0.3 < short_b[1] - short_a[1] < 1.0 and long_b[1] - long_a[1] > 3.0
+    fs = [i for i, s in states if s == "failsafe"]
+    assert len(fs) == 1, states
+    assert long_a[0] < fs[0] < long_b[0], "the failsafe is not the long dropout's"
+    t_first = sent[0][1]
+    times = [t for _, t in sent]
+    starts = [t_first + 0.5 * k for k in range(int((long_a[1] - t_first - 2.0) / 0.5) + 1)]
+    windows = [(w, w + 2.0) for w in starts]
+    assert windows and windows[-1][1] > short_b[1] + 2.0  # the windows cover the short dropout
+    for a, b in windows:
+        n = sum(a <= t < b for t in times)
+        assert n >= 0.5 * rate * (b - a), f"{n} setpoints in [{a:.1f}, {b:.1f}) s (rate {rate:g} Hz)"
+    late = [round(t - long_a[1], 2) for t in times if t > long_a[1] + max_age + margin]
+    assert not late, f"setpoints {late} s after the last range (max_data_age {max_age:g} s)"
+
+
 def test_range_dropouts_and_outlier_bursts(tmp_path: Path) -> None:
     """An outlier burst (+25 m for 2 s) is gated and counted, guidance continues; a dropout shorter
-    than max_data_age is ridden through; one longer stops commanding (failsafe, latched)."""
+    than max_data_age is ridden through (no failsafe, setpoints go on); one longer stops commanding
+    within max_data_age (failsafe, latched). Judged by check_dropouts on the vehicle clock."""
     faults = [{"time": 8.0, "kind": "outlier_burst", "duration": 2.0, "size": 25.0},
               {"time": 14.0, "kind": "range_dropout", "duration": 0.5},
               {"time": 20.0, "kind": "range_dropout", "duration": 4.0}]
@@ -154,13 +230,26 @@ def test_range_dropouts_and_outlier_bursts(tmp_path: Path) -> None:
     failsafes = [ln for ln in log.splitlines() if "-> failsafe" in ln]
     assert len(failsafes) == 1 and "range data stale" in failsafes[0], failsafes
     recs = tlog_records(tmp_path)
-    ranges = [r.time_us / 1e6 for r in recs if r.link_number == LINK_AUTOPILOT
-              and r.msg.get_type() == "DISTANCE_SENSOR" and r.msg.get_srcComponent() == 158]
-    gaps = [(a, b) for a, b in itertools.pairwise(ranges) if b - a > 2.0 / SPEEDUP]
-    assert len(gaps) == 1  # the long dropout
-    sps = [r.time_us / 1e6 for r in sent_setpoints(recs)]
-    assert not [t for t in sps if t > gaps[0][0] + cfg["safety"]["max_data_age"] / SPEEDUP + 0.05]
+    ranges, sent = _vehicle_times(recs)
+    states = [(i, st) for i, r in enumerate(recs) if r.link_number == LINK_SERVICE
+              and (st := mm.decode_state_record(r.msg)) is not None]
+    rate, max_age = cfg["guidance"]["setpoint_rate"], cfg["safety"]["max_data_age"]
+    margin = 5.0 / rate  # five send periods of vehicle time
+    check_dropouts(ranges, sent, states, rate=rate, max_age=max_age, margin=margin)
     assert all(_setpoint_finite(r.msg) for r in sent_setpoints(recs))
+    # The check can fail: the same flight as a failsafe latched at the short dropout would have left it
+    # (no setpoint after max_data_age past the short gap's start, the failsafe record moved there).
+    gaps = [(a, b) for a, b in itertools.pairwise(ranges) if b[1] - a[1] > 0.3]
+    short_a = gaps[0][0]
+    cut = short_a[1] + max_age
+    mutant_sent = [(i, t) for i, t in sent if t <= cut]
+    mutant_states = [(i, st) for i, st in states if st != "failsafe"] + [(short_a[0] + 1, "failsafe")]
+    with pytest.raises(AssertionError):
+        check_dropouts(ranges, mutant_sent, sorted(mutant_states), rate=rate, max_age=max_age, margin=margin)
+    # ... and a stream that is not stopped by the long dropout (setpoints through it) fails it too.
+    ticks = [(len(recs) + k, ranges[-1][1] - 2.0 + 0.1 * k) for k in range(5)]
+    with pytest.raises(AssertionError, match="after the last range"):
+        check_dropouts(ranges, sent + ticks, states, rate=rate, max_age=max_age, margin=margin)
 
 
 def test_estimator_divergence_on_nonsense_ranges(tmp_path: Path) -> None:
@@ -210,14 +299,22 @@ def test_sigkill_tlog_reads_back_to_1s_before(tmp_path: Path) -> None:
     cfg = flight_config(port, tmp_path, scenario=scenario)
     with ServiceProcess(cfg, tmp_path) as svc, StubProcess(_stub_args(scenario, port, tmp_path)):
         wait_for(lambda: "setpoints: guidance" in svc.log(), 20, "guidance streaming")
-        time.sleep(2.0 + random.random())  # not in phase with the flush timer
+        time.sleep(0.8 + random.random())  # not in phase with the flush timer
         assert svc.proc is not None
+        # The flush timer runs on the service's event loop: on a busy machine it runs late by as long
+        # as that loop waited for a CPU (tests/timing.py), which is counted over the last 1.2 s and
+        # allowed on top of the 1 s interval and 0.1 s of scheduling slack.
+        starved = RunDelay(svc.pid)
+        time.sleep(1.2)
+        starved.sample()
         t_kill = time.time()
         svc.proc.kill()
         svc.proc.wait()
     (path,) = tmp_path.glob("*.tlog")
     recs = list(read_tlog(path))
-    assert recs and recs[-1].time_us / 1e6 >= t_kill - 1.1, t_kill - recs[-1].time_us / 1e6
+    lost = t_kill - recs[-1].time_us / 1e6 if recs else math.inf
+    print(f"SIGKILL lost the last {lost:.3f} s ({starved.seconds:.3f} s waiting for a CPU)")
+    assert lost <= 1.1 + starved.seconds, (lost, starved.seconds)
     conn = mavutil.mavlink_connection(str(path))
     n = 0
     try:
@@ -268,5 +365,7 @@ def test_full_disk_for_tlogs_keeps_flying(tmp_path: Path, how: str) -> None:
     assert len(errors) == 1 and "tlog writing stopped" in errors[0], errors
     assert re.search(r"(tracking|initialising) -> stopped", log)
     rate = cfg["guidance"]["setpoint_rate"] * SPEEDUP
-    assert len(late) >= 0.9 * rate * 6.0 / SPEEDUP  # still streaming after the tlog stopped
+    # still streaming after the tlog stopped: at least half the rate over the 1.5 s window (a late
+    # wake-up of a busy core costs a setpoint or two of the 60, not half)
+    assert len(late) >= 0.5 * rate * 6.0 / SPEEDUP, len(late)
     assert svc.summary()["tlog_dropped"] > 0

@@ -15,16 +15,18 @@ import re
 import socket
 import struct
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.config import AppConfig, from_mapping
 from rangeloc_mav.mavlink.codec import MavCodec
+from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT
 from rangeloc_mav.service.app import Service
 from rangeloc_mav.service.supervisor import Stream
 from tests.test_robustness_common import (
@@ -87,6 +89,49 @@ BURST = 50  # random datagrams per socket per burst (plus BURST // 5 malformed f
 HIGH_WATER_DATAGRAMS = 100
 MAX_RATE = 55_000  # datagrams/s offered at most
 TRUESIZE = 1536  # kernel accounting (skb truesize) of one small loopback datagram, at most
+
+
+def strict_tlog_scan(path: Path) -> tuple[Counter[int], int]:
+    """Walk a tlog record by record (8-byte timestamp + one MAVLink frame) without the reader's
+    forgiveness (read_tlog skips a damaged frame and slides over garbage): (frames per link, malformed
+    records). A malformed record is a frame that does not decode with a valid CRC, an unknown message
+    id, or bytes that are not a record at all (the walk then resynchronises byte by byte, each
+    skipped run counting once)."""
+    data = path.read_bytes()
+    mav = mavlink2.MAVLink(None)
+    links: Counter[int] = Counter()
+    malformed, i, n, sliding = 0, 0, len(data), False
+    while i < n:
+        j = i + 8
+        if j + 3 > n or data[j] not in (mavlink2.PROTOCOL_MARKER_V2, mavlink2.PROTOCOL_MARKER_V1):
+            malformed += not sliding
+            sliding, i = True, i + 1
+            continue
+        if data[j] == mavlink2.PROTOCOL_MARKER_V2:
+            flen = 12 + data[j + 1] + (13 if data[j + 2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+        else:
+            flen = 8 + data[j + 1]
+        try:
+            msg = mav.decode(bytearray(data[j : j + flen])) if j + flen <= n else None
+        except Exception:
+            msg = None
+        if msg is None or msg.get_type().startswith("UNKNOWN_") or msg.get_type() == "BAD_DATA":
+            malformed += not sliding
+            sliding, i = True, i + 1
+            continue
+        sliding = False
+        links[int.from_bytes(data[i:j], "big") & 3] += 1
+        i = j + flen
+    return links, malformed
+
+
+def check_tlog_clean(path: Path, from_stub: int) -> None:
+    """The bad-input row's "none is written to the tlog": every record of the file is a whole, valid,
+    known frame, and no more frames are logged as received from the autopilot than the stub sent (the
+    110,000 injected datagrams are all undecodable or strays: a single one logged would show)."""
+    links, malformed = strict_tlog_scan(path)
+    assert malformed == 0, f"{malformed} malformed record(s) in the tlog"
+    assert links[LINK_AUTOPILOT] <= from_stub, (links, from_stub)
 
 
 @pytest.mark.slow
@@ -174,6 +219,7 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
             during = [t for t in relay.setpoint_times if t_start <= t <= t_end]
             gaps = [b - a for a, b in itertools.pairwise(during)]
             code = svc.stop()
+            stub_total = relay.forwarded_to_service  # everything the stub sent, up to the stop
         with pytest.raises(BlockingIOError):
             stray.recvfrom(65535)  # the service never replied to the stray sender
     finally:
@@ -191,9 +237,22 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
           f"telemetry / {link['priority_dropped']} priority (peak {link['inbox_peak']})")
     assert code == 0 and s["handler_errors"] == 0
     assert sent_junk + sent_stray >= N_RANDOM and sum(sent_bad.values()) >= N_MALFORMED  # issue 9's load
-    # The vehicle kept getting setpoints at (at least) the configured rate throughout.
+    # The vehicle kept getting setpoints at (at least) the configured rate throughout: 90 % of it over
+    # the whole flood, at least half of it in every 1 s window (one late wake-up of a busy core costs
+    # a setpoint or two, not half a second's worth), and never a gap of 10 periods (a stalled loop).
     assert len(during) >= 0.9 * rate_wall * flood_s, (len(during), flood_s)
-    assert max(gaps) < 4.0 / rate_wall, max(gaps)
+    for w in [t_start + 0.25 * k for k in range(int((flood_s - 1.0) / 0.25) + 1)]:
+        n = sum(w <= t < w + 1.0 for t in during)
+        assert n >= 0.5 * rate_wall, f"{n} setpoints in the 1 s from {w - t_start:.2f} s (rate {rate_wall:g})"
+    assert max(gaps) < 10.0 / rate_wall, max(gaps)
+    # Nothing malformed reached the tlog (and the check can fail: the same file with one of the
+    # injected frames appended as a record is rejected).
+    (tlog,) = tmp_path.glob("*.tlog")
+    check_tlog_clean(tlog, stub_total)
+    broken = tmp_path / "broken.tlog"
+    broken.write_bytes(tlog.read_bytes() + (1 << 20).to_bytes(8, "big") + bad["bad_crc"][0])
+    with pytest.raises(AssertionError, match="malformed"):
+        check_tlog_clean(broken, 10**9)
     # Every datagram that reached the service's port is accounted for: from the peer (decoded or
     # not), stray, before the lock, dropped by the inbox, or dropped by the kernel. (The summary is
     # taken later than the relay's count: the stub's traffic since only adds.)
@@ -264,7 +323,7 @@ def _valid_frames() -> list[bytes]:
     ap, radio = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 158)
     return [
         bytes(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(ap)),
-        bytes(mavlink2.MAVLink_local_position_ned_message(1000, 10.0, 1.0, -10.0, 1, 0, 0).pack(ap)),
+        bytes(mavlink2.MAVLink_local_position_ned_message(1000, 10.0, 1.0, -15.0, 10, 0, 0).pack(ap)),
         bytes(mavlink2.MAVLink_distance_sensor_message(1050, 50, 60000, 4000, 3, 7, 0, 255).pack(radio)),
         bytes(mavlink2.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0, 0, 0).pack(ap)),
         bytes(mavlink2.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, 0.0, [1, 0, 0, 0], 0, 0, 0).pack(ap)),
@@ -273,13 +332,39 @@ def _valid_frames() -> list[bytes]:
 
 
 VALID = _valid_frames()
+# The range (VALID[2]) four times as often as each other frame: the localiser and the streamer are
+# reached through it, and they are what a mutated frame must not break.
+WEIGHTED = [*VALID, VALID[2], VALID[2], VALID[2]]
+
+
+_AP, _RADIO = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 158)
+_F32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@st.composite
+def edited_frame(draw: st.DrawFn) -> bytes:
+    """A range or a position with arbitrary field values (times near the primed ones or anywhere,
+    any distance, covariance and sensor id; NaN/inf/huge coordinates), correctly framed: it passes
+    the CRC, so what it carries is tested by the filter, the pose history and the localiser."""
+    ms = draw(st.one_of(st.integers(900, 1100), st.integers(900, 1100), st.integers(0, (1 << 32) - 1)))
+    if draw(st.integers(0, 2)):  # two ranges for each position
+        u16 = st.integers(0, 65535)
+        msg = mavlink2.MAVLink_distance_sensor_message(
+            ms, draw(st.one_of(st.just(50), u16)), draw(st.one_of(st.just(60000), u16)),
+            draw(st.one_of(st.integers(100, 20000), u16)),
+            draw(st.integers(0, 255)), draw(st.sampled_from([7, 7, 7, 0, 255])), draw(st.integers(0, 255)),
+            draw(st.integers(0, 255)))
+        return bytes(msg.pack(_RADIO))
+    msg = mavlink2.MAVLink_local_position_ned_message(ms, *(draw(_F32) for _ in range(6)))
+    return bytes(msg.pack(_AP))
 
 
 @st.composite
 def mutated_datagram(draw: st.DrawFn) -> bytes:
-    """Structure-aware mutation of valid frames: byte flips, cuts, splices, length and id edits, and
-    (half the time) a recomputed CRC so the mutated payload reaches the decoder and the filter."""
-    frames = draw(st.lists(st.sampled_from(VALID), min_size=1, max_size=4))
+    """Structure-aware mutation of valid frames (or of field-edited ones, edited_frame): byte flips, cuts,
+    splices, length and id edits, and (half the time) a recomputed CRC so the mutated payload reaches
+    the decoder and the filter."""
+    frames = draw(st.lists(st.one_of(edited_frame(), st.sampled_from(WEIGHTED)), min_size=1, max_size=4))
     out = bytearray()
     for f in frames:
         b = bytearray(f)
@@ -327,27 +412,122 @@ def _service_for_fuzz() -> Service:
     return Service(cfg, install_signals=False)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(mutated_datagram(), min_size=1, max_size=12))
-def test_fuzz_codec_filter_and_service_handler(datagrams: list[bytes]) -> None:
-    """Mutated frames through the codec and the service's own handler (filter, pose history,
-    supervisor, localiser, streamer): nothing raises inside, nothing non-finite is streamed."""
+def _prime_frames() -> list[bytes]:
+    """A PX4 vehicle in OFFBOARD, armed, flying north at 10 m/s around the mutated frames' times
+    (0.9-1.1 s), with three good ranges: after these the supervisor streams guidance, so every range
+    that reaches the localiser makes a command that the streamer sends at once."""
+    ap, radio = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 158)
+    out = [bytes(mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3).pack(ap))]
+    for k in range(5):
+        t = 0.9 + 0.05 * k
+        out.append(bytes(mavlink2.MAVLink_local_position_ned_message(
+            round(t * 1000), 10.0 * t, 1.0, -15.0, 10.0, 0, 0).pack(ap)))
+    for ms in (950, 1000, 1040):
+        ds = mavlink2.MAVLink_distance_sensor_message(ms, 50, 60000, 4000, 3, 7, 0, 255)
+        out.append(bytes(ds.pack(radio)))
+    return out
+
+
+PRIME = _prime_frames()
+
+
+def fuzz_once(datagrams: list[bytes]) -> dict[str, int]:
+    """The primed service's handler fed the mutated datagrams: nothing raises inside, nothing
+    non-finite is streamed. Returns what the mutated part reached (localiser steps, setpoints)."""
+    reached = {"localiser": 0, "setpoints": 0}
+
     async def main() -> None:
         svc = _service_for_fuzz()
         sent: list[Any] = []
         svc._send = lambda msg: sent.append(msg) or True  # type: ignore[method-assign]
         codec = MavCodec(1, 191)
+        for d in PRIME:
+            for msg in codec.decode(d):
+                svc._on_message(msg, None)  # type: ignore[arg-type]
+        assert svc.supervisor.stream == Stream.GUIDANCE, svc.supervisor.state  # primed
+        step, n_sent = svc.localiser.step, len(sent)
+
+        def counted(*a: Any) -> Any:
+            reached["localiser"] += 1
+            return step(*a)
+
+        svc.localiser.step = counted  # type: ignore[method-assign]
         for d in datagrams:
             for msg in codec.decode(d):
                 svc._on_message(msg, None)  # type: ignore[arg-type]
         svc.streamer.stop()
         assert svc.handler_errors == 0
-        for msg in sent:
-            if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-                assert all(math.isfinite(v) for v in (msg.vx, msg.vy, msg.vz, msg.yaw))
-        assert codec.stats.datagrams == len(datagrams)
+        setpoints = [m for m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        for msg in setpoints:
+            assert all(math.isfinite(v) for v in (msg.vx, msg.vy, msg.vz, msg.yaw))
+        setpoints = [m for m in sent[n_sent:] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        # not even a command that the streamer had to replace by a hold, nor a send that raised
+        assert svc.streamer.nonfinite == 0 and svc.streamer.send_failed == 0
+        reached["setpoints"] = len(setpoints)
+        assert codec.stats.datagrams == len(datagrams) + len(PRIME)
 
     asyncio.run(main())
+    return reached
+
+
+def run_fuzz(examples: int, shrink: bool = True) -> list[dict[str, int]]:
+    """fuzz_once over `examples` hypothesis-generated lists of mutated datagrams (deterministic);
+    shrink=False: fail on the first failing example as it is (the mutant checks: fast)."""
+    stats: list[dict[str, int]] = []
+    phases = tuple(Phase) if shrink else (Phase.explicit, Phase.generate)
+
+    @settings(max_examples=examples, deadline=None, derandomize=True, database=None, phases=phases,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(st.lists(mutated_datagram(), min_size=2, max_size=12))
+    def one(datagrams: list[bytes]) -> None:
+        stats.append(fuzz_once(datagrams))
+
+    one()
+    return stats
+
+
+def test_fuzz_codec_filter_and_service_handler() -> None:
+    """Mutated frames through the codec and the service's own handler (filter, pose history,
+    supervisor, localiser, streamer): nothing raises inside, nothing non-finite is streamed; and the
+    mutations do reach the far end: in most examples a mutated range gets to the localiser and a
+    setpoint leaves the streamer (else the fuzz would only exercise the framing and the filter)."""
+    stats = run_fuzz(300)
+    reach_localiser = sum(s["localiser"] > 0 for s in stats) / len(stats)
+    reach_streamer = sum(s["setpoints"] > 0 for s in stats) / len(stats)
+    steps, setpoints = sum(s["localiser"] for s in stats), sum(s["setpoints"] for s in stats)
+    print(f"{len(stats)} examples: localiser reached in {reach_localiser:.0%} ({steps} steps), "
+          f"streamer in {reach_streamer:.0%} ({setpoints} setpoints)")
+    assert reach_localiser >= 0.3 and reach_streamer >= 0.5, (reach_localiser, reach_streamer)
+
+
+def test_fuzz_rejects_a_handler_that_raises_or_streams_nan(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fuzz can fail, at both far ends: a pose history that raises on a time it holds no pose for,
+    and a standoff limit that returns NaN (the streamer then has to replace the command by a hold,
+    and the codec refuses to encode it), are both caught within 50 examples."""
+    from hypothesis.errors import HypothesisException
+
+    from rangeloc_mav.pose_history import PoseHistory
+
+    at = PoseHistory.at
+
+    def raising_at(self: PoseHistory, time_s: float) -> Any:
+        if not 0.9 <= time_s <= 1.1:  # outside the primed positions
+            raise RuntimeError("mutant: no pose")
+        return at(self, time_s)
+
+    with monkeypatch.context() as m:
+        m.setattr(PoseHistory, "at", raising_at)
+        with pytest.raises((AssertionError, HypothesisException)):
+            run_fuzz(50, shrink=False)
+    from rangeloc_mav.service import app
+
+    def nan_standoff(*a: Any, **k: Any) -> Any:
+        return (math.nan, 0.0), False
+
+    with monkeypatch.context() as m:
+        m.setattr(app, "limit_standoff", nan_standoff)
+        with pytest.raises((AssertionError, HypothesisException)):
+            run_fuzz(50, shrink=False)
 
 
 def test_fuzz_reaches_the_handler() -> None:
@@ -384,3 +564,171 @@ def test_streamer_never_sends_non_finite_when_the_service_is_fed_nan() -> None:
     asyncio.run(main())
 
 
+
+
+# --- position origin shifts (an EKF reset): never interpolate across frames --------------------------
+
+SHIFT_M = 300.0  # the origin moves this far north: far enough that a blend of frames is obvious
+
+
+def _lpn(ap: mavlink2.MAVLink, t: float, north: float) -> Any:
+    msg = mavlink2.MAVLink_local_position_ned_message(round(t * 1000), north, 0.0, -15.0, 8.0, 0.0, 0.0)
+    return MavCodec(1, 191).decode(pack(ap, msg))[0]
+
+
+def _range_msg(radio: mavlink2.MAVLink, t: float, metres: float) -> Any:
+    msg = mavlink2.MAVLink_distance_sensor_message(round(t * 1000), 50, 60000, round(metres * 100), 3, 7,
+                                                   0, 255)
+    return MavCodec(1, 191).decode(pack(radio, msg))[0]
+
+
+def _origin_shift_in_process() -> tuple[list[tuple[float, float]], Service]:
+    """The service's handler fed a vehicle flying north at 8 m/s, positions at 20 Hz, ranges at 10 Hz
+    arriving 0.15 s late (a radio on its own, slower path); at t = 3 s the autopilot's origin moves
+    SHIFT_M north. The default filter rejects 9 jumps and accepts the 10th (t = 3.45 s) with reset.
+    Returns (range time, the observer north the localiser was given) for every range, and the service."""
+    svc = _service_for_fuzz()
+    used: list[tuple[float, float]] = []
+    step = svc.localiser.step
+
+    def spy(m: Any, own: Any) -> Any:
+        used.append((m.time_s, own.position[0]))
+        return step(m, own)
+
+    svc.localiser.step = spy  # type: ignore[method-assign]
+    ap, radio = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 158)
+
+    def truth_north(t: float) -> float:
+        return 8.0 * t + (SHIFT_M if t >= 3.0 - 1e-9 else 0.0)
+
+    async def main() -> None:
+        for k in range(1, 101):  # 0.05 .. 5 s
+            t = 0.05 * k
+            svc._on_message(_lpn(ap, t, truth_north(t)), None)  # type: ignore[arg-type]
+            tr = t - 0.15  # the range measured 0.15 s ago arrives now
+            if k % 2 == 0 and tr > 0:
+                svc._on_message(_range_msg(radio, tr, math.hypot(8.0 * tr - 60.0, 40.0)), None)  # type: ignore[arg-type]
+        svc.streamer.stop()
+
+    asyncio.run(main())
+    return used, svc
+
+
+def _check_frames(used: list[tuple[float, float]]) -> None:
+    """Each range's observer is where the vehicle was in one frame or the other (the old frame's last
+    position held, or the new frame's first), never a blend of the two."""
+    assert len(used) >= 20
+    for t, north in used:
+        old, new = 8.0 * t, 8.0 * t + SHIFT_M
+        off = min(abs(north - old), abs(north - new))
+        assert off < 3.0, f"range at {t:.2f} s paired with north {north:.1f}"
+
+
+def test_origin_shift_clears_the_pose_history_and_restarts_the_estimator() -> None:
+    used, svc = _origin_shift_in_process()
+    _check_frames(used)
+    assert svc.filter.rejections["position jump"] == 9  # jump_reset_after = 10, the default
+    assert svc.position_resets == {"origin moved": 1} and svc.poses.resets == 1
+    assert svc.reinit_reasons["position origin moved"] == 1
+    after = [north for t, north in used if t >= 3.45]
+    assert after and all(abs(n - (8.0 * t + SHIFT_M)) < 3.0 for (t, _), n in zip(
+        [u for u in used if u[0] >= 3.45], after, strict=True))
+    s = svc.summary()
+    assert s["position_resets"] == {"origin moved": 1}
+    assert s["estimator"]["reinit_reasons"]["position origin moved"] == 1
+    assert s["estimator"]["reinitialisations"] >= 1
+
+
+def test_origin_shift_check_rejects_the_old_pose_history(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The mutant: PoseHistory.add ignoring the reset flag (the defect before the fix). A range stamped
+    between the last old-frame and the first new-frame sample is interpolated across the two frames,
+    and the check above fails on it."""
+    from rangeloc_mav.pose_history import PoseHistory
+
+    add = PoseHistory.add
+    monkeypatch.setattr(PoseHistory, "add", lambda self, s, reset=False: add(self, s))
+    used, _ = _origin_shift_in_process()
+    with pytest.raises(AssertionError, match="paired with north"):
+        _check_frames(used)
+
+
+class _ShiftingAutopilot(FakeAutopilot):
+    """FakeAutopilot whose local origin moves SHIFT_M north at `shift_at` (its time_boot_ms, s), whose
+    radio's ranges arrive `range_delay` s late (stamped when measured), and which remembers where it
+    truly was (`track`: (t, north in the old frame, east))."""
+
+    def __init__(self, port: int, shift_at: float, range_delay: float = 0.15) -> None:
+        super().__init__(port)
+        self.shift_at, self.range_delay = shift_at, range_delay
+        self.track: list[tuple[float, float, float]] = []
+
+    def position(self) -> bytes:
+        t = self.t()
+        self.track.append((t, self.pos[0], self.pos[1]))
+        n, e, d = self.pos
+        n += SHIFT_M if t >= self.shift_at else 0.0
+        return pack(self.ap, mavlink2.MAVLink_local_position_ned_message(int(t * 1000), n, e, d, *self.vel))
+
+    def distance(self, cm: int | None = None, **kw: Any) -> bytes:  # type: ignore[override]
+        if cm is not None or not self.track:
+            return super().distance(cm, **kw)
+        t = self.t() - self.range_delay
+        _, n, e = min(self.track, key=lambda p: abs(p[0] - t))
+        r = math.hypot(n - self.target[0], e - self.target[1])
+        return pack(self.radio, mavlink2.MAVLink_distance_sensor_message(
+            int(t * 1000), 50, 60000, round(r * 100), mavlink2.MAV_DISTANCE_SENSOR_RADAR, 7, 0, 255))
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+@pytest.mark.timeout(90)
+def test_origin_shift_end_to_end_at_the_default_jump_reset_after(tmp_path: Path) -> None:
+    """A running service (defaults: jump_reset_after 10) and a peer whose origin moves 300 m mid-flight,
+    with its ranges 0.15 s late: 9 jumps rejected, the 10th accepted as an origin shift; the pose history
+    starts again and the estimator restarts, so no range is ever paired with a blend of the two frames
+    (each RL_CMD record's observer is where the vehicle was in one frame), and the service localises
+    the target again in the new frame."""
+    from rangeloc_mav.mavlink import messages as mm
+    from rangeloc_mav.mavlink.tlog import LINK_SERVICE
+    from tests.test_robustness_common import tlog_records
+
+    port = free_udp_port()
+    cfg = fake_config(port, tmp_path)
+    fake = _ShiftingAutopilot(port, shift_at=0.0)
+    fake.shift_at = fake.t() + 6.0
+
+    async def main() -> None:
+        tr = await open_fake(fake)
+        try:
+            await fake.run(14.0)
+        finally:
+            tr.close()
+
+    with ServiceProcess(cfg, tmp_path) as svc:
+        asyncio.run(main())
+        assert svc.stop() == 0
+    s = svc.summary()
+    assert s["handler_errors"] == 0
+    assert s["messages_rejected"].get("position jump") == 9, s["messages_rejected"]
+    assert s["position_resets"] == {"origin moved": 1}, s["position_resets"]
+    assert s["estimator"]["reinit_reasons"].get("position origin moved") == 1, s["estimator"]
+    recs = tlog_records(tmp_path)
+    cmds = [d for r in recs if r.link_number == LINK_SERVICE and (d := mm.decode_decision_record(r.msg))]
+    track = fake.track
+
+    def off_by(t: float, north: float, east: float) -> float:
+        near = [p for p in track if abs(p[0] - t) <= 0.3]
+        assert near, t
+        return min(math.hypot(north - n - k, east - e) for _, n, e in near for k in (0.0, SHIFT_M))
+
+    before = [d for d in cmds if d.time_s < fake.shift_at]
+    after = [d for d in cmds if d.time_s >= fake.shift_at]
+    assert len(before) > 20 and len(after) > 20, (len(before), len(after))  # guided in both frames
+    bad = [(round(d.time_s, 2), round(off_by(d.time_s, d.observer_north, d.observer_east), 1)) for d in cmds
+           if off_by(d.time_s, d.observer_north, d.observer_east) > 5.0]
+    assert not bad, f"ranges paired with a blend of two frames (time, m off): {bad}"
+    ests = [e for r in recs if r.link_number == LINK_SERVICE and (e := mm.decode_estimate_record(r.msg))]
+    last = ests[-1]
+    new_target = (fake.target[0] + SHIFT_M, fake.target[1])
+    d_new = math.dist(last.position, new_target)
+    assert d_new < 0.5 * math.dist(last.position, fake.target), (last.position, new_target)

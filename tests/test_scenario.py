@@ -51,8 +51,9 @@ def test_specific_scenarios() -> None:
 
 
 def test_app_sections_validate_with_the_app() -> None:
-    # the app owns estimator:/guidance:; check our files against its schema when it is importable
-    config = pytest.importorskip("rangeloc_mav.config")
+    # the app owns estimator:/guidance:; check our files against its schema (the project's own module:
+    # imported, never skipped, so that an import error in it fails here too)
+    from rangeloc_mav import config
     for f in FILES:
         sc = load_scenario(f)
         config.from_mapping(config.EstimatorConfig, sc.estimator, "estimator")

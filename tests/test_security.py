@@ -161,8 +161,10 @@ def test_other_systems_and_components_are_ignored(tmp_path: Path) -> None:
     assert rej.get("wrong system", 0) >= 2 * 3 * n and rej.get("wrong component", 0) >= 2 * 3 * n, rej
     assert "pilot took over" not in log and "failsafe" not in log
     assert s["ranges_rejected"] == 0  # the foreign ranges are not "ours rejected": never considered
-    ests = [mm.decode_estimate_record(r.msg) for r in tlog_records(tmp_path) if r.link_number == LINK_SERVICE]
-    assert all(abs(e.position[0]) < 500 for e in ests if e is not None)  # 590 m ranges never used
+    ests = [e for r in tlog_records(tmp_path) if r.link_number == LINK_SERVICE
+            and (e := mm.decode_estimate_record(r.msg)) is not None]
+    assert len(ests) >= 20, len(ests)  # the real ranges were used (else the check below is empty)
+    assert all(abs(e.position[0]) < 500 for e in ests)  # 590 m ranges never used
 
 
 def test_listens_on_loopback_unless_configured(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """End to end: the real SITL stub and the real service, two processes over UDP loopback, at speed-up.
 
-A pilot/GCS client (rangeloc_mav.service.demo.Pilot) engages on its own stub link, as a person
+A pilot/GCS client (rangeloc_mav.evaluation.demo.Pilot) engages on its own stub link, as a person
 would. Each flight is bounded (the demo's own timeouts plus pytest-timeout) and every process
 is stopped (SIGTERM, then SIGKILL) by the demo's `finally`.
 """
@@ -19,8 +19,9 @@ import pytest
 import yaml
 from pymavlink import mavutil
 
+from rangeloc_mav.evaluation import demo
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
-from rangeloc_mav.service import demo
+from tests.timing import ExitTiming, recording_stop_process
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(90)]
 
@@ -47,8 +48,12 @@ def fly(tmp: Path, autopilot: str, *, scenario: Path = PAPER, duration: float = 
         json=True, scenario=str(scenario), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True,
         config_overrides=overrides or {},
     )
-    result = demo.fly(args)
+    timings: list[ExitTiming] = []
+    with pytest.MonkeyPatch.context() as mp:  # the service's exit timed without CPU starvation
+        mp.setattr(demo, "stop_process", recording_stop_process(timings))
+        result = demo.fly(args)
     assert result["outcome"] == "flown", Path(result["service_log"]).read_text()[-3000:]
+    result["service_exit_timing"] = timings[0]  # demo.fly stops the service first, then the stub
     return result
 
 
@@ -106,7 +111,9 @@ def test_tlog_reads_back_with_mavutil(px4_flight: dict[str, Any]) -> None:
 
 def test_sigterm_exits_zero_fast_and_tlog_is_complete(px4_flight: dict[str, Any]) -> None:
     r = px4_flight
-    assert r["service_exit_code"] == 0 and r["service_exit_s"] < 2.0
+    timing = r["service_exit_timing"]
+    print(timing)
+    assert r["service_exit_code"] == 0 and timing.own_s < 2.0, timing  # the README's 2 s, CPU waits apart
     assert r["states"][-1] == "stopped"  # the last record was written: nothing cut off
     data = Path(r["tlog"]).read_bytes()
     records = list(read_tlog(r["tlog"], include_unknown=True))

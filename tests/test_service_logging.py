@@ -30,10 +30,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from rangeloc_sim.testing import free_udp_port
 
 from rangeloc_mav.config import AppConfig, ConfigError, RangeSourceConfig, from_mapping
+from rangeloc_mav.evaluation import demo
 from rangeloc_mav.evaluation.replay import load_truth, replay_tlog
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.tlog import LINK_SERVICE, read_tlog
-from rangeloc_mav.service import demo
 from tests.test_service_notify import REPO, ServiceProcess, write_config
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(60)]
@@ -154,7 +154,8 @@ def test_demo_prints_a_summary_then_one_json_object(demo_run: dict[str, Any]) ->
     assert Path(result["tlog"]).is_file() and result["setpoints_sent"] > 0 and result["ranges_accepted"] > 0
     assert isinstance(result["ranges_rejected"], int) and isinstance(result["state"], str)
     assert result["max_abs_turn_rate_rad_s"] > 0
-    assert result["final_error_m"] is None or math.isfinite(result["final_error_m"])
+    # an estimate exists after 12 s of flight, and its error is a number (None would mean no estimate)
+    assert result["final_error_m"] is not None and math.isfinite(result["final_error_m"]), result
     human = "\n".join(lines[:-1])
     assert "rangeloc-mav demo:" in human and "final state" in human
     assert f"tlog               {result['tlog']}" in human

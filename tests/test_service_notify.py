@@ -25,6 +25,7 @@ import yaml
 from rangeloc_sim.testing import StubProcess, free_udp_port
 
 from tests.test_systemd_notify import Receiver
+from tests.timing import stop_timed
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "config" / "scenarios" / "paper.yaml"
@@ -158,11 +159,10 @@ def test_ready_status_watchdog_stopping_from_the_real_service(
                        "4 watchdog pings after READY=1")
             assert svc.proc is not None and svc.proc.poll() is None
             t_term = time.monotonic()
-            svc.signal(signal.SIGTERM)
-            code, waited = svc.wait(5)
+            timing = stop_timed(svc.proc, signal.SIGTERM)  # 2 s, CPU waits apart (tests/timing.py)
             stub_log = stub.log()
     log = svc.log()
-    assert code == 0 and waited < 2.0, (code, waited, log[-2000:], stub_log[-1000:])
+    assert timing.code == 0 and timing.own_s < 2.0, (timing, log[-2000:], stub_log[-1000:])
 
     msgs = rx.snapshot()
     texts = [m for _, m in msgs]

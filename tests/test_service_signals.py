@@ -9,7 +9,6 @@ Every process is ended in a `finally` (ServiceProcess/StubProcess, demo.fly).
 from __future__ import annotations
 
 import argparse
-import functools
 import signal
 import time
 from pathlib import Path
@@ -17,12 +16,13 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from rangeloc_sim.testing import StubProcess, free_udp_port, stop_process
+from rangeloc_sim.testing import StubProcess, free_udp_port
 
+from rangeloc_mav.evaluation import demo
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, LINK_SERVICE, read_tlog
-from rangeloc_mav.service import demo
 from tests.test_service_notify import PAPER, ServiceProcess, stub_args, write_config
+from tests.timing import ExitTiming, recording_stop_process, stop_timed
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(60)]
 
@@ -48,9 +48,9 @@ def test_sighup_rotates_the_tlog_and_records_continue(tmp_path: Path) -> None:
             svc.wait_log("tlog rotated", timeout=5)
             time.sleep(1.0)  # records in the second file
             assert svc.proc is not None and svc.proc.poll() is None, "SIGHUP must not stop the service"
-            svc.signal(signal.SIGTERM)
-            code, waited = svc.wait(5)
-    assert code == 0 and waited < 2.0, (code, waited, svc.log()[-2000:])
+            assert svc.proc is not None
+            timing = stop_timed(svc.proc, signal.SIGTERM)
+    assert timing.code == 0 and timing.own_s < 2.0, (timing, svc.log()[-2000:])
     files = list(tlog_dir.glob("*.tlog"))
     assert len(files) == 2, files
     first, second = sorted((_records(f) for f in files), key=lambda recs: recs[0].time_us)
@@ -71,7 +71,8 @@ def test_sigint_stops_an_engaged_service_like_sigterm_and_never_disarms(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # demo's stop, with SIGINT instead of SIGTERM (Ctrl-C in a terminal)
-    monkeypatch.setattr(demo, "stop_process", functools.partial(stop_process, sig=signal.SIGINT))
+    timings: list[ExitTiming] = []
+    monkeypatch.setattr(demo, "stop_process", recording_stop_process(timings, sig=signal.SIGINT))
     args = argparse.Namespace(
         duration=12.0, speedup=8.0, autopilot="px4", port=free_udp_port(), out=str(tmp_path), json=True,
         scenario=str(PAPER), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True, config_overrides={},
@@ -79,7 +80,8 @@ def test_sigint_stops_an_engaged_service_like_sigterm_and_never_disarms(
     r = demo.fly(args)
     log = Path(r["service_log"]).read_text()
     assert r["outcome"] == "flown", log[-3000:]
-    assert r["service_exit_code"] == 0 and r["service_exit_s"] < 2.0, log[-3000:]
+    # within 2 s, CPU waits apart (tests/timing.py); demo.fly stops the service first
+    assert r["service_exit_code"] == 0 and timings[0].own_s < 2.0, (timings[0], log[-3000:])
     assert "SIGINT: stopping" in log and "Traceback" not in log and "KeyboardInterrupt" not in log
     states = r["states"]
     assert {"initialising", "tracking"} & set(states), states  # it was commanding when stopped

@@ -49,27 +49,88 @@ def run_stream(
     return sent
 
 
+def run_virtual(script: Callable[[SetpointStreamer], None], duration: float, rate: float = 50.0,
+                scale: float = 1.0, loop: Any = None) -> list[tuple[float, Setpoint]]:
+    """The streamer on FakeLoop's virtual clock (below): its timing is the streamer's own arithmetic,
+    exact, whatever else the machine is doing."""
+    loop = loop or FakeLoop()
+    sent: list[tuple[float, Setpoint]] = []
+
+    def send(sp: Setpoint) -> bool:
+        sent.append((loop.time(), sp))
+        return True
+
+    s = SetpointStreamer(send, rate, ALT, time_scale=scale, loop=loop)
+    script(s)
+    loop.run_until(duration)
+    s.stop()
+    return sent
+
+
 def test_rate_and_resend_of_last_command() -> None:
-    async def script(s: SetpointStreamer) -> None:
+    def script(s: SetpointStreamer) -> None:
         s.update_own(down=-15.0, yaw=0.5)
         s.set_stream(Stream.GUIDANCE)
         s.set_command((3.0, 4.0), 0.9)
 
-    sent = run_stream(script, 0.5, rate=50.0)
+    sent = run_virtual(script, 0.51, rate=50.0)
     # first a hold (no command yet when the stream started), then the command, re-sent
-    assert sent[0][1] == Setpoint(0.0, 0.0, 0.0, 0.5)
+    assert sent[0] == (0.0, Setpoint(0.0, 0.0, 0.0, 0.5))
     assert all(sp == Setpoint(3.0, 4.0, 0.0, 0.9) for _, sp in sent[1:])
-    assert 20 <= len(sent) <= 30  # 50 Hz for 0.5 s
+    assert len(sent) == 2 + 25  # the hold and the command at 0, then one every 20 ms up to 0.5 s
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(sent[1:])]
-    assert max(gaps) < 0.04
+    assert all(abs(g - 0.02) < 1e-9 for g in gaps), gaps
+
+
+def test_a_new_command_restarts_the_period() -> None:
+    """A command between re-sends goes out at once and the next re-send is a whole period after it."""
+    loop = FakeLoop()
+    streamers: list[SetpointStreamer] = []
+
+    def script(s: SetpointStreamer) -> None:
+        streamers.append(s)
+        s.set_stream(Stream.GUIDANCE)
+        s.set_command((1.0, 0.0), 0.0)
+        loop.call_at(0.105, lambda: s.set_command((2.0, 0.0), 0.0))
+
+    sent = run_virtual(script, 0.2, rate=10.0, loop=loop)
+    times = [round(t, 9) for t, _ in sent]
+    assert times == [0.0, 0.0, 0.1, 0.105, 0.205][: len(times)] and len(times) == 4, times
 
 
 def test_time_scale_multiplies_the_wall_rate() -> None:
-    async def script(s: SetpointStreamer) -> None:
-        s.set_stream(Stream.HOLD)
+    sent = run_virtual(lambda s: s.set_stream(Stream.HOLD), 0.305, rate=10.0, scale=10.0)
+    # 10 Hz of vehicle time at 10x = 100 Hz of wall time: at 0 and every 10 ms up to 0.3 s
+    assert len(sent) == 31
+    assert all(abs((b[0] - a[0]) - 0.01) < 1e-9 for a, b in itertools.pairwise(sent))
 
-    sent = run_stream(script, 0.3, rate=10.0, scale=10.0)  # 10 Hz of vehicle time at 10x = 100 Hz
-    assert 22 <= len(sent) <= 34
+
+class LateLoop:
+    """FakeLoop whose `late_at`-th timer callback runs `by` seconds after its due time (one late
+    wake-up of a busy core)."""
+
+    def __init__(self, late_at: int, by: float) -> None:
+        self.inner = FakeLoop()
+        self.late_at, self.by, self.calls = late_at, by, 0
+
+    def time(self) -> float:
+        return self.inner.time()
+
+    def call_at(self, when: float, cb: Callable[[], None]) -> FakeHandle:
+        self.calls += 1
+        return self.inner.call_at(when + (self.by if self.calls == self.late_at else 0.0), cb)
+
+    def run_until(self, t_end: float) -> None:
+        self.inner.run_until(t_end)
+
+
+def test_a_late_wake_up_restarts_the_grid_without_a_burst() -> None:
+    """The 5th re-send wakes 35 ms late (1.75 periods at 50 Hz): it goes out then, the next one a whole
+    period later; no catch-up burst of the missed ones, and never a gap below the period."""
+    sent = run_virtual(lambda s: s.set_stream(Stream.HOLD), 0.3, rate=50.0, loop=LateLoop(5, 0.035))
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(sent)]
+    assert min(gaps) >= 0.02 - 1e-9, gaps
+    assert max(gaps) == pytest.approx(0.02 + 0.035) and sum(g > 0.021 for g in gaps) == 1, gaps
 
 
 def test_stop_is_immediate() -> None:
@@ -107,19 +168,17 @@ def test_nonfinite_command_becomes_a_counted_hold() -> None:
 def test_send_errors_do_not_kill_the_timer() -> None:
     calls: list[int] = []
 
-    async def main() -> SetpointStreamer:
-        def send(sp: Setpoint) -> bool:
-            calls.append(1)
-            raise OSError("boom")
+    loop = FakeLoop()
 
-        s = SetpointStreamer(send, 50.0, ALT)
-        s.set_stream(Stream.HOLD)
-        await asyncio.sleep(0.1)
-        s.stop()
-        return s
+    def send(sp: Setpoint) -> bool:
+        calls.append(1)
+        raise OSError("boom")
 
-    s = asyncio.run(main())
-    assert len(calls) >= 3 and s.send_failed == len(calls) and s.sent == 0
+    s = SetpointStreamer(send, 50.0, ALT, loop=loop)  # type: ignore[arg-type]
+    s.set_stream(Stream.HOLD)
+    loop.run_until(0.1)
+    s.stop()
+    assert len(calls) == 6 and s.send_failed == len(calls) and s.sent == 0  # 0, 20, ..., 100 ms
 
 
 @pytest.mark.parametrize("stream", [Stream.HOLD, Stream.GUIDANCE])

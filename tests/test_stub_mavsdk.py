@@ -7,14 +7,14 @@ import csv
 from pathlib import Path
 
 import pytest
-from rangeloc_sim.testing import StubProcess, free_udp_port
 
-mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.offboard import VelocityNedYaw  # noqa: E402
+# mavsdk is a hard dependency (pyproject): imported, never skipped
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.offboard import VelocityNedYaw
+from rangeloc_sim.testing import StubProcess, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = str(ROOT / "config/scenarios/paper.yaml")

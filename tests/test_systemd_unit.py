@@ -19,12 +19,22 @@ from pathlib import Path
 import pytest
 
 from rangeloc_mav.service.install import InstallError, default_unit_source, find_executable, render_unit
+from tests.tools import require_tool
 
 UNIT = Path(__file__).resolve().parents[1] / "config" / "rangeloc-mav.service"
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
-needs_systemd_analyze = pytest.mark.skipif(
-    SYSTEMD_ANALYZE is None, reason="systemd-analyze not installed (.ci/run installs the systemd package)"
-)
+
+
+@pytest.fixture
+def systemd_analyze() -> str:
+    """The systemd-analyze binary; a skip where it is missing, a failure in CI (tests/tools.py)."""
+    require_tool(SYSTEMD_ANALYZE is not None, "systemd-analyze (the unit-file checks)",
+                 ".ci/run installs the systemd package")
+    assert SYSTEMD_ANALYZE is not None
+    return SYSTEMD_ANALYZE
+
+
+needs_systemd_analyze = pytest.mark.usefixtures("systemd_analyze")
 
 
 def parse_unit(text: str) -> dict[str, dict[str, list[str]]]:
@@ -107,8 +117,9 @@ def test_sandboxing_exposure_stays_low(tmp_path: Path) -> None:
         text=True,
         timeout=60,
     )
-    if "--offline" in proc.stderr and ("unrecognized" in proc.stderr or "Unknown" in proc.stderr):
-        pytest.skip("this systemd-analyze has no `security --offline` (systemd < 250)")
+    no_offline = "--offline" in proc.stderr and ("unrecognized" in proc.stderr or "Unknown" in proc.stderr)
+    require_tool(not no_offline, "systemd-analyze security --offline (the sandboxing exposure check)",
+                 "systemd >= 250")
     summary = [line for line in proc.stdout.splitlines() if "Overall exposure" in line]
     assert proc.returncode == 0, summary or proc.stderr  # exposure 2.5 or less out of 10
 

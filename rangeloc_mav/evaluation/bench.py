@@ -284,6 +284,7 @@ class AutopilotPeer:
         self.setpoints = 0
         self.guidance_setpoints = 0
         self.received = 0
+        self.sent_datagrams = 0  # handed to the kernel (the test of the load accounts for each one)
 
     def close(self) -> None:
         self.sock.close()
@@ -301,6 +302,7 @@ class AutopilotPeer:
     def _send(self, frame: bytes) -> None:
         with contextlib.suppress(ConnectionRefusedError):  # ICMP from before the service bound
             self.sock.send(frame)
+            self.sent_datagrams += 1
 
     def send_heartbeat(self) -> None:
         from pymavlink.dialects.v20 import ardupilotmega as m
@@ -481,19 +483,21 @@ def blast_main(argv: list[str]) -> None:
 
     signal.signal(signal.SIGTERM, on_term)
     t0 = time.perf_counter()
-    sent = 0
+    sent = failed = 0
     while not stop:
         elapsed = time.perf_counter() - t0
         if elapsed >= seconds:
             break
         due = int(elapsed * rate) + 1
         while sent < due:  # behind after a stall: catch up, it is still bounded by rate * elapsed
-            with contextlib.suppress(OSError):
+            try:
                 sock.send(frames[sent % len(frames)])
+            except OSError:  # not handed to the kernel (ENOBUFS, ICMP): never on the wire
+                failed += 1
             sent += 1
         time.sleep(0.001)
     elapsed = time.perf_counter() - t0
-    print(json.dumps({"sent": sent, "seconds": elapsed}), flush=True)
+    print(json.dumps({"sent": sent, "failed": failed, "seconds": elapsed}), flush=True)
 
 
 def _percentile(values: list[float], q: float) -> float:

@@ -466,7 +466,8 @@ def replay_tlog(
                 report.other_distance_sensors += 1
         ev = filt.classify(msg)
         if isinstance(ev, PositionEvent):
-            history.add(ev.sample)  # as the service: PoseHistory itself restarts when time goes back
+            # as the service: a reset (reboot or accepted origin jump) starts a new history
+            history.add(ev.sample, reset=ev.reset)
             report.positions += 1
             report.positions_track.append((ev.sample.time_s, ev.sample.north, ev.sample.east))
         elif isinstance(ev, RangeEvent):

@@ -148,6 +148,17 @@ class Service:
         self._vehicle_time: tuple[float, float] | None = None  # (time_boot_ms / 1000, monotonic)
         self._pending: list[Any] = []  # supervisor actions not carried out yet (_apply)
         self._applying = False
+        # Position resets by cause (PositionEvent.reset: "origin moved" = an accepted position jump,
+        # the autopilot's EKF moved its local origin; "time went backwards" = a reboot).
+        self.position_resets: Counter[str] = Counter()
+        # Estimator re-initialisations by reason: the tracker's own (time going backwards, runs of
+        # rejections, health) and the service's restart on an origin shift. The tracker's counter
+        # starts again at 0 on that restart, so the service keeps the totals.
+        self.reinit_reasons: Counter[str] = Counter()
+        self._reinits_seen = 0  # the tracker's reinitialisations already in reinit_reasons
+        self._reinits_before = 0  # reinitialisations of trackers before the last origin restart
+        self._estimator_restarted = False  # an origin restart the supervisor has not heard of yet
+        self._last_reinit_reason: str | None = None
 
     # --- clock --------------------------------------------------------------------------------
 
@@ -286,6 +297,7 @@ class Service:
     def summary(self) -> dict[str, Any]:
         """Counters for logs, the demo and tests."""
         links = {lk.name: lk.stats.as_dict() for lk in (self.link, self.range_link) if lk is not None}
+        tracker = self.localiser.tracker
         return {
             "state": str(self.supervisor.state),
             "reason": self.supervisor.reason,
@@ -305,8 +317,14 @@ class Service:
             "tlog": str(self.tlog.path) if self.tlog is not None and self.tlog.path else None,
             "tlog_dropped": self.tlog.dropped if self.tlog is not None else 0,
             "state_changes": len(self.supervisor.changes),
-            "estimator": {"reinitialisations": self.localiser.tracker.reinitialisations,
-                          "last_reinit_reason": self.localiser.tracker.last_reinit_reason},
+            "estimator": {"reinitialisations": self._reinits_before + tracker.reinitialisations,
+                          "last_reinit_reason": self._last_reinit_reason,
+                          "reinit_reasons": dict(self.reinit_reasons),
+                          # the range noise the estimator has learned (estimation/noise.py): a
+                          # scale on each range's nominal sigma (sigma_r or the message's)
+                          "range_noise_scale": tracker.noise.scale,
+                          "range_sigma_m": self.config.estimator.sigma_r * tracker.noise.scale},
+            "position_resets": dict(self.position_resets),
         }
 
     def _log_stats(self) -> None:
@@ -337,7 +355,9 @@ class Service:
             self._on_range(ev.measurement, now)
         elif isinstance(ev, mm.PositionEvent):
             s = ev.sample
-            self.poses.add(s)
+            if ev.reset:
+                self._on_position_reset(s)
+            self.poses.add(s, reset=ev.reset)  # never interpolate across a reset (another frame)
             self._last_position_rx = now
             self.streamer.update_own(down=s.down)
             self._apply(self.supervisor.position(now, s.north, s.east, -s.down))
@@ -358,6 +378,36 @@ class Service:
         ) == (self.filter.range_source.system_id, self.filter.range_source.component_id) \
                 and ev.reason not in _NOT_OUR_RANGE:
             self.ranges_rejected[ev.reason] += 1
+
+    def _on_position_reset(self, s: mm.PositionSample) -> None:
+        """The positions before s are in another frame. A reboot restarts the vehicle's clock too,
+        and the tracker re-initialises by itself on the range time going back. An origin shift
+        keeps the clock: the target estimate is still in the old frame, so the estimator restarts
+        here (from the next range), before any range is paired with a new-frame position."""
+        latest = self.poses.latest
+        if latest is not None and s.time_s < latest.time_s:
+            self.position_resets["time went backwards"] += 1
+            return
+        self.position_resets["origin moved"] += 1
+        log.warning("position origin moved by %.1f m at t=%.3f s (EKF reset): pose history cleared, "
+                    "estimator restarted", math.dist((s.north, s.east, s.down),
+                                                     (latest.north, latest.east, latest.down))
+                    if latest is not None else math.nan, s.time_s)
+        self._count_reinits()
+        self._reinits_before += self.localiser.tracker.reinitialisations + 1
+        self._reinits_seen = 0
+        self.reinit_reasons["position origin moved"] += 1
+        self._last_reinit_reason = "position origin moved"
+        self.localiser.reset()
+        self._estimator_restarted = True
+
+    def _count_reinits(self) -> None:
+        tracker = self.localiser.tracker
+        if tracker.reinitialisations > self._reinits_seen:
+            new = tracker.reinitialisations - self._reinits_seen
+            self.reinit_reasons[tracker.last_reinit_reason or "?"] += new
+            self._reinits_seen = tracker.reinitialisations
+            self._last_reinit_reason = tracker.last_reinit_reason
 
     def _on_status(self, status: mm.VehicleStatus, now: float) -> None:
         if self.flavour is None:
@@ -404,6 +454,7 @@ class Service:
             # not from a chain of headings nobody flew.
             self.localiser.last_command = None
         result = self.localiser.step(m, own)
+        self._count_reinits()
         up = result.update
         est = up.estimate
         cmd = result.command
@@ -425,8 +476,9 @@ class Service:
         if est is not None:
             self._record(mm.estimate_record(est))
         valid = est is not None and est.healthy
+        restarted, self._estimator_restarted = up.reinitialised or self._estimator_restarted, False
         self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged,
-                                             restarted=up.reinitialised))
+                                             restarted=restarted))
         if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:
             self._record_decision(cmd, velocity, m.range_m, pose)
 
