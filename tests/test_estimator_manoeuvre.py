@@ -55,18 +55,21 @@ def _target(t: float) -> tuple[float, float]:
 
 
 def _run(cfg: EstimatorConfig, until: float) -> TargetTracker:
+    """Ranges with the configured noise (a radio has some: exact ones would teach the learned range
+    noise, estimation/noise.py, a quarter of it, and the monitor's NIS would not be the one meant)."""
     tr = TargetTracker(cfg)
+    noise = np.random.default_rng(4).normal(0.0, cfg.sigma_r, round(until / 0.1) + 1)
     for k in range(round(until / 0.1) + 1):
         t = 0.1 * k
         c, p = _circle(t), _target(t)
-        tr.process(RangeMeasurement(t, math.hypot(p[0] - c[0], p[1] - c[1])), (*c, 0.0))
+        tr.process(RangeMeasurement(t, math.hypot(p[0] - c[0], p[1] - c[1]) + noise[k]), (*c, 0.0))
         if k == round(11.9 / 0.1):
             assert tr.estimate().converged and tr.reinitialisations == 0
     return tr
 
 
 def test_monitor_widens_an_established_filter_after_a_manoeuvre() -> None:
-    """Exact ranges, a filter converged for 12 s, then the target turns: the monitor fires and the
+    """Ranges with 0.3 m noise, a filter converged for 12 s, then the target turns: the monitor fires and the
     tracker widens the single EKF (mode stays 'ekf'), which then follows the new velocity."""
     init = InitConfig(mode="prior", position=(0.0, 0.0), velocity=(1.0, 0.0), position_sigma=1.0,
                       velocity_sigma=1.0)

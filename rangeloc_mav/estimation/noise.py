@@ -56,6 +56,12 @@ PRIOR_WEIGHT_DOWN = 10.0
 # The message's covariance is a hint (it cannot even express more than 16 cm, MAVLINK.md): 1 triplet
 MESSAGE_PRIOR_WEIGHT = 1.0
 _MAD_TO_SIGMA = 1.4826
+# The learned scale stays within these bounds of the prior: a configured sigma_r is a guess good to
+# a factor of 2, so 4x either way is room to spare, and a broken radio sending random numbers
+# (tests/test_robustness_faults.py) must not teach the filter that anything goes; a message's
+# covariance is only a hint (it cannot express more than 16 cm), so up to 1000x above it
+SCALE_BOUNDS = (0.25, 4.0)
+MESSAGE_SCALE_BOUNDS = (0.25, 1000.0)
 _WINSOR = 2.5
 # below this many triplets the winsorising bound is at most CAP nominal sigmas (a step in the ranges,
 # an outlier burst's edge, on the third range must not read as 40x the noise)
@@ -129,7 +135,8 @@ class RangeNoiseEstimator:
                 # truthful filter it read 0.81 in 1 run of 100, the consistency monitor took the
                 # filter's NIS as inflated and restarted a good track (paper.yaml, 1000 runs: 1)
                 sd2 = min(1.0, sd2 * (1.0 + 2.0 * math.sqrt(3.0 / n)))
-            self._scale = math.sqrt((n0 + n * sd2) / (n0 + n))  # (N4)
+            lo, hi = MESSAGE_SCALE_BOUNDS if self._message_sigma else SCALE_BOUNDS
+            self._scale = min(max(math.sqrt((n0 + n * sd2) / (n0 + n)), lo), hi)  # (N4), bounded
 
     @property
     def scale(self) -> float:
