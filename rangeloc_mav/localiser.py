@@ -76,7 +76,6 @@ class Localiser:
         self.last_command: Command | None = None
         # only `plan` reads the ring bank's hypotheses: the others do not pay for building them
         self._wants_hypotheses = guidance.strategy == "plan"
-        self._estimator = estimator
 
     def _hypotheses(self, own: OwnState, range_sigma: float) -> Hypotheses | None:
         """The ring bank's hypotheses relative to the observer (None once one filter runs)."""
@@ -85,7 +84,7 @@ class Localiser:
             return None
         x = bank.x
         rel = np.column_stack([own.position[0] - x[:, 0], own.position[1] - x[:, 1]])
-        cfg = self._estimator
+        cfg = self.tracker.config
         height = 0.0 if cfg.range_geometry == "horizontal" else -cfg.target_altitude - own.down
         sigma = range_sigma if math.isfinite(range_sigma) else cfg.sigma_r
         return Hypotheses(rel, x[:, 2:4].copy(), bank.weights, height, sigma)
