@@ -1,12 +1,14 @@
 """The one localisation step that the offline simulator and the live service both run.
 
 Per accepted range: estimator predict/update (TargetTracker), then the heading strategy on the
-updated estimate, then a velocity + yaw command. Pure and synchronous: time comes in with the
+updated estimate, then a velocity + yaw command with the clearance rule applied (every strategy's:
+guidance/clearance.py). Pure and synchronous: time comes in with the
 data (the sender's clock), the caller supplies the observer state at the measurement's time.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -15,6 +17,7 @@ import numpy as np
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker, TrackerUpdate
+from rangeloc_mav.guidance.clearance import RangeClearance
 from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
 from rangeloc_mav.guidance.strategies import GuidanceProblem, HeadingStrategy, Hypotheses, make_strategy
 
@@ -41,13 +44,15 @@ class OwnState:
 
 @dataclass(frozen=True, slots=True)
 class Command:
-    """Fly `heading` at `speed`: velocity (north, east) m/s and yaw rad (yaw = heading)."""
+    """Fly `velocity` (north, east) m/s with yaw rad = `heading`: the strategy's `heading` at
+    `speed`, less what the clearance rule removed (`limited`: None, "estimate" or "measured range")."""
 
     time_s: float
     heading: float
     speed: float
     velocity: tuple[float, float]
     decision: HeadingDecision
+    limited: str | None = None
 
     @property
     def yaw(self) -> float:
@@ -69,36 +74,55 @@ class Localiser:
         guidance: GuidanceConfig,
         strategy: HeadingStrategy | None = None,
         rng: np.random.Generator | None = None,
+        min_standoff: float = 5.0,
     ) -> None:
+        """`min_standoff`: safety.min_standoff, m, the clearance rule's 3-D distance."""
         self.guidance = guidance
         self.tracker = TargetTracker(estimator)
+        self.clearance = RangeClearance(min_standoff)
         self.strategy = strategy if strategy is not None else make_strategy(guidance, rng)
         self.last_command: Command | None = None
         # only `plan` reads the ring bank's hypotheses: the others do not pay for building them
         self._wants_hypotheses = guidance.strategy == "plan"
 
-    def _hypotheses(self, own: OwnState, range_sigma: float) -> Hypotheses | None:
+    def _height(self, own: OwnState) -> float:
+        """The observer's height above the target (m; 0 when the ranges are horizontal)."""
+        cfg = self.tracker.config
+        return 0.0 if cfg.range_geometry == "horizontal" else -cfg.target_altitude - own.down
+
+    def _hypotheses(self, own: OwnState, sigma: float) -> Hypotheses | None:
         """The ring bank's hypotheses relative to the observer (None once one filter runs)."""
         bank = self.tracker.bank
         if bank is None:
             return None
         x = bank.x
         rel = np.column_stack([own.position[0] - x[:, 0], own.position[1] - x[:, 1]])
-        cfg = self.tracker.config
-        height = 0.0 if cfg.range_geometry == "horizontal" else -cfg.target_altitude - own.down
-        sigma = range_sigma if math.isfinite(range_sigma) else cfg.sigma_r
-        return Hypotheses(rel, x[:, 2:4].copy(), bank.weights, height, sigma)
+        return Hypotheses(rel, x[:, 2:4].copy(), bank.weights, self._height(own), sigma)
 
     def reset(self) -> None:
         self.tracker.reset()
+        self.clearance.reset()
         self.last_command = None
+
+    def _kept_command_cleared(self, own: OwnState) -> Command | None:
+        """No estimate to fly on: the command being flown (the last one) under the clearance rule
+        on the measured range alone (no direction), or None when the rule leaves it as it is."""
+        last = self.last_command
+        if last is None:
+            return None
+        clear = self.clearance.apply(last.velocity, own.position, own.position, self._height(own),
+                                     self.tracker.config.sigma_r, own_velocity=own.velocity)
+        if clear.limited is None:
+            return None
+        return dataclasses.replace(last, time_s=own.time_s, velocity=clear.velocity, limited=clear.limited)
 
     def step(self, measurement: RangeMeasurement, own: OwnState) -> StepResult:
         """Use one range taken at `own.time_s` from `own.position`; return the next command."""
+        self.clearance.observe(measurement.time_s, measurement.range_m)
         update = self.tracker.process(measurement, own.ned)
         est = update.estimate
         if est is None or not est.healthy:
-            return StepResult(update, None)
+            return StepResult(update, self._kept_command_cleared(own))
         last = self.last_command
         prev = own.heading if last is None else last.heading
         # dt of this step: the time since the last command, never more than the nominal period,
@@ -106,6 +130,7 @@ class Localiser:
         dt = self.guidance.period
         if last is not None:
             dt = min(max(measurement.time_s - last.time_s, _MIN_STEP_S), dt)
+        sigma = est.range_sigma_m if math.isfinite(est.range_sigma_m) else self.tracker.config.sigma_r
         rel = (own.position[0] - est.position[0], own.position[1] - est.position[1])
         if rel[0] == 0.0 and rel[1] == 0.0:  # estimate on top of us: keep the heading
             rel = (1e-6 * math.cos(prev), 1e-6 * math.sin(prev))
@@ -116,17 +141,21 @@ class Localiser:
             speed=self.guidance.speed,
             dt=dt,
             max_turn_rate=self.guidance.max_turn_rate,
-            hypotheses=self._hypotheses(own, est.range_sigma_m) if self._wants_hypotheses else None,
+            hypotheses=self._hypotheses(own, sigma) if self._wants_hypotheses else None,
         )
         decision = self.strategy(problem)
         heading = wrap_angle(decision.heading)
         speed = self.guidance.speed
+        clear = self.clearance.apply((speed * math.cos(heading), speed * math.sin(heading)),
+                                     own.position, est.position, self._height(own), sigma,
+                                     est.position_sigma_m, est.velocity, own.velocity)
         command = Command(
             time_s=measurement.time_s,
             heading=heading,
             speed=speed,
-            velocity=(speed * math.cos(heading), speed * math.sin(heading)),
+            velocity=clear.velocity,
             decision=decision,
+            limited=clear.limited,
         )
         self.last_command = command
         return StepResult(update, command)

@@ -519,13 +519,13 @@ def test_fuzz_rejects_a_handler_that_raises_or_streams_nan(monkeypatch: pytest.M
         m.setattr(PoseHistory, "at", raising_at)
         with pytest.raises((AssertionError, HypothesisException)):
             run_fuzz(50, shrink=False)
-    from rangeloc_mav.service import app
+    from rangeloc_mav.guidance import clearance
 
     def nan_standoff(*a: Any, **k: Any) -> Any:
-        return (math.nan, 0.0), False
+        return clearance.Clearance((math.nan, 0.0), "mutant")
 
     with monkeypatch.context() as m:
-        m.setattr(app, "limit_standoff", nan_standoff)
+        m.setattr(clearance.RangeClearance, "apply", nan_standoff)
         with pytest.raises((AssertionError, HypothesisException)):
             run_fuzz(50, shrink=False)
 

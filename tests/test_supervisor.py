@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from rangeloc_mav.config import EngagementConfig, SafetyConfig
@@ -16,7 +14,6 @@ from rangeloc_mav.service.supervisor import (
     Stream,
     Supervisor,
     TakeoffCommand,
-    limit_standoff,
 )
 
 SAFETY = SafetyConfig(geofence_radius=100.0, min_standoff=5.0, max_data_age=0.5, link_timeout=3.0)
@@ -324,17 +321,3 @@ def test_every_change_is_recorded() -> None:
     s.tick(1.0)
     # the heartbeat comes before the estimate in this feed: initialising, then tracking
     assert [c.new for c in s.changes] == [State.STANDBY, State.INITIALISING, State.TRACKING, State.FAILSAFE]
-
-
-def test_standoff_removes_inward_velocity_only() -> None:
-    # observer 6 m north of the target, flying south at 8 m/s: at most 1 m/s inward left
-    v, limited = limit_standoff((-8.0, 0.0), (6.0, 0.0), (0.0, 0.0), 5.0, horizon_s=1.0)
-    assert limited and v == pytest.approx((-1.0, 0.0))
-    # inside the circle: no inward part at all, tangential kept
-    v, limited = limit_standoff((-3.0, 4.0), (4.0, 0.0), (0.0, 0.0), 5.0)
-    assert limited and v == pytest.approx((0.0, 4.0))
-    # outward or far: untouched
-    assert limit_standoff((8.0, 0.0), (6.0, 0.0), (0.0, 0.0), 5.0) == ((8.0, 0.0), False)
-    assert limit_standoff((-8.0, 0.0), (60.0, 0.0), (0.0, 0.0), 5.0) == ((-8.0, 0.0), False)
-    v, _ = limit_standoff((-8.0, 0.0), (math.nan, 0.0), (0.0, 0.0), 5.0)
-    assert v == (-8.0, 0.0)

@@ -4,8 +4,9 @@ Per step k (t_k = k * dt, k = 0 .. steps, so the last sample is at t = duration)
   1. the World measures a range at t_k (None on dropout / out of sensor limits);
   2. Localiser.step consumes it with the observer's OwnState at t_k (position, velocity,
      heading = course) and returns the next command (None until an estimate exists);
-  3. the command's heading/speed becomes a rangeloc_sim Command and moves the world one dt;
-     with no command the previous heading is kept.
+  3. the command's velocity (the strategy's heading at its speed, after the clearance rule) and
+     yaw become a rangeloc_sim Command and move the world one dt; with no command the previous
+     one is kept.
 The scenario's sensor and target faults (range_dropout, outlier_burst, target_manoeuvre) are
 applied; link_drop and pilot_mode need a link and an autopilot and are left to the SITL stub.
 
@@ -27,7 +28,7 @@ import numpy as np
 from rangeloc_sim.scenario import FaultSpec, Scenario
 from rangeloc_sim.world import Command, World
 
-from rangeloc_mav.config import ConfigError, EstimatorConfig, GuidanceConfig, from_mapping
+from rangeloc_mav.config import ConfigError, EstimatorConfig, GuidanceConfig, SafetyConfig, from_mapping
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
 from rangeloc_mav.guidance.strategies import GuidanceProblem, HeadingStrategy, make_strategy
@@ -200,11 +201,13 @@ def run_closed_loop(
     seed: int = 0,
     record_problems: bool = False,
     estimator: EstimatorConfig | None = None,
+    min_standoff: float = SafetyConfig.min_standoff,
 ) -> RunRecord:
     """One closed-loop run of `scenario` flying `strategy`, world seeded with `seed`.
 
     `estimator` replaces the scenario's estimator section (used to try tunings); its prior, when
     `init.mode` is prior and no position is given, is drawn from the world as for the scenario.
+    `min_standoff` is the clearance rule's (safety.min_standoff, guidance/clearance.py).
     """
     world = World(scenario, seed=seed)
     if estimator is None:
@@ -219,7 +222,7 @@ def run_closed_loop(
     problems: list[tuple[GuidanceProblem, HeadingDecision]] = []
     if record_problems:
         strat = _recording(strat, problems)
-    loc = Localiser(ecfg, gcfg, strategy=strat)
+    loc = Localiser(ecfg, gcfg, strategy=strat, min_standoff=min_standoff)
 
     n = scenario.steps + 1
     dt = scenario.dt
@@ -237,7 +240,7 @@ def run_closed_loop(
     obs, tgt = world.observer, world.target
     initial_heading = obs.course
     flying = initial_heading
-    speed = gcfg.speed
+    velocity = Command.from_heading(flying, gcfg.speed)
     faults = [f for f in scenario.faults if f.kind in _OFFLINE_FAULTS]
     manoeuvres_done: set[int] = set()
     for k in range(n):
@@ -261,7 +264,7 @@ def run_closed_loop(
                 covariance[k] = est.covariance
             if res.command is not None:
                 flying = res.command.heading
-                speed = res.command.speed
+                velocity = Command(*res.command.velocity, flying)
                 commanded[k] = True
                 decision_j[k] = res.command.decision.gain
         else:  # dropout: record the tracker's prediction to t_k (the tracker itself is unchanged)
@@ -271,7 +274,7 @@ def run_closed_loop(
                 covariance[k] = est.covariance
         heading[k] = flying
         if k < n - 1:
-            world.step(dt, Command.from_heading(flying, speed))
+            world.step(dt, velocity)
 
     return RunRecord(
         time_s=time_s, target=target, estimate=estimate, covariance=covariance, observer=observer,

@@ -48,7 +48,6 @@ from rangeloc_mav.service.supervisor import (
     Stream,
     Supervisor,
     TakeoffCommand,
-    limit_standoff,
 )
 from rangeloc_mav.service.systemd import HealthPolicy, SystemdNotifier, WatchdogGate, run_watchdog
 
@@ -107,7 +106,7 @@ class Service:
         self.install_signals = install_signals
         self._t0 = time.monotonic()
         g = config.guidance
-        self.localiser = Localiser(config.estimator, g.core())
+        self.localiser = Localiser(config.estimator, g.core(), min_standoff=config.safety.min_standoff)
         self.poses = PoseHistory()
         self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude, now=0.0)
         self.filter = mm.MessageFilter(
@@ -460,10 +459,8 @@ class Service:
         cmd = result.command
         velocity: tuple[float, float] | None = None
         if cmd is not None and est is not None:
-            velocity, limited = limit_standoff(
-                cmd.velocity, own.position, est.position, self.config.safety.min_standoff,
-                height=-self.config.estimator.target_altitude - pose.down)
-            self.commands_sent["standoff_limited"] += int(limited)
+            velocity = cmd.velocity  # the clearance rule is the core's (guidance/clearance.py)
+            self.commands_sent["standoff_limited"] += int(cmd.limited is not None)
             self.streamer.set_command(velocity, cmd.yaw)
         # After the setpoint: counters, the FIM and the tlog record are not on the range -> setpoint path.
         if up.accepted:

@@ -367,36 +367,3 @@ def _due(last: float | None, now: float) -> bool:
     return last is None or now - last >= COMMAND_RETRY_S
 
 
-# --- safety shaping of a command (pure) --------------------------------------------------------
-
-
-def limit_standoff(
-    velocity: tuple[float, float],
-    observer: tuple[float, float],
-    target: tuple[float, float],
-    min_standoff: float,
-    horizon_s: float = 1.0,
-    height: float = 0.0,
-) -> tuple[tuple[float, float], bool]:
-    """Remove the inward part of `velocity` that would bring the observer within min_standoff.
-
-    min_standoff is the 3-D distance to the target, the observer `height` m above it (a drone 15 m
-    over a target is 15 m away): the horizontal velocity is limited at the horizontal radius
-    sqrt(min_standoff^2 - height^2), and not at all from min_standoff or more above. The inward
-    (toward the target estimate) speed is capped at (distance - that radius) / horizon_s, so the
-    observer slows its approach and never crosses the circle; the tangential part is kept.
-    Returns (velocity, limited).
-    """
-    dn, de = observer[0] - target[0], observer[1] - target[1]
-    dist = math.hypot(dn, de)
-    if height != 0.0:
-        min_standoff = math.sqrt(max(min_standoff * min_standoff - height * height, 0.0))
-    if min_standoff <= 0 or dist == 0.0 or not math.isfinite(dist):
-        return velocity, False
-    un, ue = dn / dist, de / dist  # outward unit vector
-    radial = velocity[0] * un + velocity[1] * ue  # > 0 outward
-    max_inward = max(0.0, dist - min_standoff) / horizon_s
-    if -radial <= max_inward:
-        return velocity, False
-    excess = -radial - max_inward  # inward speed to remove
-    return (velocity[0] + excess * un, velocity[1] + excess * ue), True

@@ -1,0 +1,142 @@
+"""The clearance rule (guidance/clearance.py, issue 17): no command closes on the target inside
+safety.min_standoff, judged on the measured range as well as the estimate."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
+from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.guidance.clearance import RangeClearance, limit_standoff
+from rangeloc_mav.localiser import Localiser, OwnState
+
+
+def test_standoff_removes_inward_velocity_only() -> None:
+    # observer 6 m north of the target, flying south at 8 m/s: at most 1 m/s inward left
+    v, limited = limit_standoff((-8.0, 0.0), (6.0, 0.0), (0.0, 0.0), 5.0, horizon_s=1.0)
+    assert limited and v == pytest.approx((-1.0, 0.0))
+    # inside the circle: no inward part at all, tangential kept
+    v, limited = limit_standoff((-3.0, 4.0), (4.0, 0.0), (0.0, 0.0), 5.0)
+    assert limited and v == pytest.approx((0.0, 4.0))
+    # outward or far: untouched
+    assert limit_standoff((8.0, 0.0), (6.0, 0.0), (0.0, 0.0), 5.0) == ((8.0, 0.0), False)
+    assert limit_standoff((-8.0, 0.0), (60.0, 0.0), (0.0, 0.0), 5.0) == ((-8.0, 0.0), False)
+    v, _ = limit_standoff((-8.0, 0.0), (math.nan, 0.0), (0.0, 0.0), 5.0)
+    assert v == (-8.0, 0.0)
+    # a measured distance shorter than the estimate's sets the limit: 6 m measured, estimate 60 m
+    v, limited = limit_standoff((-8.0, 0.0), (60.0, 0.0), (0.0, 0.0), 5.0, distance=6.0)
+    assert limited and v == pytest.approx((-1.0, 0.0))
+
+
+def test_standoff_is_three_dimensional() -> None:
+    # 15 m above the target a 5 m standoff never limits; 4 m above it limits at 3 m horizontally
+    assert limit_standoff((-8.0, 0.0), (1.0, 0.0), (0.0, 0.0), 5.0, height=15.0) == ((-8.0, 0.0), False)
+    v, limited = limit_standoff((-8.0, 0.0), (4.0, 0.0), (0.0, 0.0), 5.0, height=4.0)
+    assert limited and v == pytest.approx((-1.0, 0.0))
+
+
+def closing_ranges(rule: RangeClearance, start: float, rate: float, n: int = 10,
+                   sigma: float = 0.0, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        rule.observe(0.1 * k, start - rate * 0.1 * k + sigma * rng.standard_normal())
+
+
+def test_far_and_consistent_leaves_the_command_alone() -> None:
+    rule = RangeClearance(5.0)
+    closing_ranges(rule, 60.0, 8.0)  # 60 -> 52.8 m
+    out = rule.apply((-8.0, 0.0), (52.8, 0.0), (0.0, 0.0), 0.0, 1.0, 1.0)
+    assert out.limited is None and out.velocity == (-8.0, 0.0)
+
+
+def test_a_wrong_estimate_behind_us_does_not_hide_a_closing_range() -> None:
+    """The estimate says the target is 20 m behind us and we fly away from it; the ranges say 7 m
+    and closing at 6 m/s (band's 0.6 m pass in the horizontal campaign before the rule): stop."""
+    rule = RangeClearance(5.0)
+    closing_ranges(rule, 12.4, 6.0, sigma=0.5)  # ... 7.0 m at 0.9 s
+    out = rule.apply((6.0, 0.0), (0.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 2.0, own_velocity=(6.0, 0.0))
+    assert out.limited == "measured range"
+    assert math.hypot(*out.velocity) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_target_driving_at_a_still_observer_is_fled() -> None:
+    """We are still, the target (estimated right, 7 m south) drives at us: fly away from it."""
+    rule = RangeClearance(5.0)
+    closing_ranges(rule, 12.4, 6.0)
+    out = rule.apply((0.0, 8.0), (7.0, 0.0), (0.0, 0.0), 0.0, 0.5, 0.5, target_velocity=(6.0, 0.0))
+    assert out.limited == "measured range"
+    assert out.velocity == pytest.approx((8.0, 0.0))
+
+
+def test_an_uncertain_direction_caps_the_speed_in_every_direction() -> None:
+    """The estimate is 10 m from us with a 10 m sigma: its direction means nothing, so even a
+    tangential command is slowed to (distance - standoff) / horizon."""
+    rule = RangeClearance(5.0)
+    for k in range(5):
+        rule.observe(0.1 * k, 10.0)
+    out = rule.apply((0.0, 8.0), (10.0, 0.0), (0.0, 0.0), 0.0, 1.0, 10.0)
+    assert out.limited is not None
+    assert math.hypot(*out.velocity) == pytest.approx(10.0 - 2.0 - 5.0, rel=1e-9)  # median - 2 sigma
+    # the same with a sharp estimate keeps the tangential command
+    sharp = rule.apply((0.0, 8.0), (10.0, 0.0), (0.0, 0.0), 0.0, 1.0, 0.1)
+    assert sharp.velocity == pytest.approx((0.0, 8.0))
+
+
+def test_one_short_outlier_does_not_trigger_the_rule() -> None:
+    rule = RangeClearance(5.0)
+    for k, r in enumerate([40.0, 40.1, 0.5, 39.9, 40.0]):
+        rule.observe(0.1 * k, r)
+    assert rule.measured_distance(1.0) == pytest.approx(38.0)
+    out = rule.apply((-8.0, 0.0), (40.0, 0.0), (0.0, 0.0), 0.0, 1.0, 1.0)
+    assert out.limited is None
+
+
+def test_high_above_the_target_nothing_is_limited() -> None:
+    rule = RangeClearance(5.0)
+    closing_ranges(rule, 17.0, 2.0)
+    out = rule.apply((-8.0, 0.0), (1.0, 0.0), (0.0, 0.0), 15.0, 1.0, 10.0)
+    assert out.limited is None and out.velocity == (-8.0, 0.0)
+
+
+def test_the_localiser_applies_the_rule_to_every_strategy() -> None:
+    """Closed loop in the plane: an observer flying straight at a parked target 40 m ahead, with
+    `straight` (which never turns away), stops short of min_standoff on the ranges alone."""
+    for strategy in ("straight", "analytic"):
+        est = EstimatorConfig(sigma_r=0.5, range_geometry="horizontal",
+                              init=InitConfig(mode="prior", position=(40.0, 0.0), position_sigma=3.0))
+        loc = Localiser(est, GuidanceConfig(strategy=strategy, speed=8.0, max_turn_rate=0.5),
+                        min_standoff=5.0)
+        rng = np.random.default_rng(1)
+        pos, vel = np.array([0.0, 0.0]), np.array([8.0, 0.0])
+        closest = math.inf
+        for k in range(100):
+            t = 0.1 * k
+            r = float(np.hypot(*(pos - (40.0, 0.0)))) + 0.5 * rng.standard_normal()
+            res = loc.step(RangeMeasurement(t, r), OwnState(t, tuple(pos), tuple(vel), 0.0))
+            if res.command is not None:
+                vel = np.array(res.command.velocity)
+            pos = pos + 0.1 * vel
+            closest = min(closest, float(np.hypot(*(pos - (40.0, 0.0)))))
+        assert closest >= 5.0, (strategy, closest)
+
+
+@pytest.mark.slow
+def test_no_strategy_comes_inside_the_standoff_on_the_horizontal_campaign() -> None:
+    """The shipped multicopter campaign flown in the plane (where a pass can be a collision),
+    every strategy: no true range below safety.min_standoff (5 m). Before the rule, band passed
+    0.62 m from a parked target (geometry 2 run 2 of seed 0: a wrong collapse 19 m off) and
+    analytic 4.05 m; 400 runs per strategy of seed 1 now keep >= 5.2 m (docs/guidance.md)."""
+    import dataclasses
+
+    from rangeloc_mav.config import SafetyConfig
+    from rangeloc_mav.evaluation.campaign import load_campaign_spec, run_campaign
+    from rangeloc_mav.resources import config_file
+
+    spec = load_campaign_spec(config_file("campaigns", "multicopter.yaml"))
+    spec = dataclasses.replace(spec, sensor=dataclasses.replace(spec.sensor, geometry="horizontal"))
+    result = run_campaign(spec, ("analytic", "band", "orbit", "plan"), geometries=8, runs=3, seed=0)
+    closest = {s: result.summary(s).min_range_m for s in result.strategies}
+    assert min(closest.values()) >= SafetyConfig().min_standoff, closest
