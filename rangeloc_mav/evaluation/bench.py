@@ -2,11 +2,14 @@
 
 In this process, one after another:
   - guidance: `measure_guidance` (optimal_heading vs PSO vs brute force, us per decision);
+  - plan: `measure_plan` (one `plan` decision, timed alone, p50/p99 over the decisions closed-loop
+    runs of ring-start.yaml pose while the ring bank's hypotheses are planned over; paper.yaml's in
+    the details);
   - EKF: `measure_ekf` (RangeEKF predict + gate + update, us per step);
   - offline loop: `run_monte_carlo` on config/scenarios/paper.yaml, steps per second of wall time
     with this process pinned to one CPU (the time includes the PCRLB the Monte Carlo computes).
 Then the service runs as its own process (`python -m rangeloc_mav.cli run --config <temp config>`,
-a udpin link on a free 127.0.0.1 port, tlog into a temp dir, auto_engage) and this process is
+a udpin link on a free 127.0.0.1 port, tlog into a temp dir, auto_engage, flying `plan`) and this process is
 its PX4 autopilot peer on a blocking UDP socket: HEARTBEAT (OFFBOARD, armed) at 1 Hz,
 LOCAL_POSITION_NED and DISTANCE_SENSOR (the range source's ids) of an observer circling a target.
   - e2e: each DISTANCE_SENSOR send (50 Hz, LOCAL_POSITION_NED of the same instant just before it)
@@ -56,11 +59,12 @@ PAPER_SCENARIO = config_file("scenarios", "paper.yaml")
 # key -> (comparison, limit); goals from issue 10, "on this machine".
 GOALS: dict[str, tuple[str, float]] = {
     "heading_us": ("<=", 8.0),
+    "plan_p99_us": ("<=", 2000.0),  # issue 17
     "pso_ratio": (">=", 200.0),
     "ekf_us": ("<=", 50.0),
     "e2e_p99_ms": ("<=", 2.0),
     "e2e_p99_loaded_ms": ("<=", 5.0),
-    "cpu_percent_10hz": ("<=", 5.0),
+    "cpu_percent_10hz": ("<=", 10.0),  # flying `plan` (issue 17; issue 10's 5% was analytic's)
     "rss_mb": ("<=", 150.0),
 }
 # key -> (label, unit) in table order; every one is a finite number in the JSON.
@@ -68,6 +72,8 @@ KEYS: dict[str, tuple[str, str]] = {
     "heading_us": ("optimal_heading per decision (median)", "us"),
     "pso_us": ("PSO 30x60 per decision (median)", "us"),
     "brute_us": ("brute force 100,001 per decision (median)", "us"),
+    "plan_p50_us": ("plan per decision during a ring start, p50", "us"),
+    "plan_p99_us": ("plan per decision during a ring start, p99", "us"),
     "pso_ratio": ("PSO / optimal_heading", "x"),
     "ekf_us": ("EKF predict + gate + update (median)", "us"),
     "sim_steps_per_s": ("offline closed loop, one core", "steps/s"),
@@ -75,7 +81,7 @@ KEYS: dict[str, tuple[str, str]] = {
     "e2e_p99_ms": ("DISTANCE_SENSOR -> setpoint, p99", "ms"),
     "e2e_max_ms": ("DISTANCE_SENSOR -> setpoint, max", "ms"),
     "e2e_p99_loaded_ms": ("same, p99 with 5,000 msg/s telemetry", "ms"),
-    "cpu_percent_10hz": ("service CPU at 10 Hz ranges (% of a core)", "%"),
+    "cpu_percent_10hz": ("service CPU at 10 Hz ranges, flying plan (% of a core)", "%"),
     "rss_mb": ("service peak resident memory", "MB"),
 }
 
@@ -89,6 +95,7 @@ RANGE_SIGMA_M = 1.0
 LOST_AFTER_S = 0.5  # a range whose setpoint has not come back by then is lost
 RESEND_MS = 90  # a setpoint stamped this long after the previous one may be the streamer's re-send
 LOAD_MSG_PER_S = 5000
+SERVICE_STRATEGY = "plan"  # the costliest strategy: the e2e goals must hold with it (issue 17)
 
 
 @dataclass(frozen=True)
@@ -101,13 +108,14 @@ class Plan:
     ekf_repeats: int
     ekf_steps: int
     sim_runs: int
+    plan_runs: int
     e2e_samples: int
     e2e_loaded_samples: int
     cpu_seconds: float
 
 
-FULL = Plan(7, 400, 20, 7, 2000, 20, 2000, 2000, 10.0)
-QUICK = Plan(3, 100, 4, 3, 300, 2, 150, 150, 2.0)
+FULL = Plan(7, 400, 20, 7, 2000, 20, 4, 2000, 2000, 10.0)
+QUICK = Plan(3, 100, 4, 3, 300, 2, 1, 150, 150, 2.0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -193,7 +201,7 @@ def service_config(port: int, tlog_dir: Path) -> dict[str, Any]:
         "link": {"url": f"udpin:127.0.0.1:{port}"},
         "range_source": {"component_id": RADIO[1], "sensor_id": SENSOR_ID},
         "autopilot": {"system_id": AUTOPILOT[0], "flavour": "px4"},
-        "guidance": {"strategy": "analytic", "speed": ORBIT_V_M_S, "setpoint_rate": 10.0,
+        "guidance": {"strategy": SERVICE_STRATEGY, "speed": ORBIT_V_M_S, "setpoint_rate": 10.0,
                      "altitude": ALTITUDE_M},
         "estimator": {"q": 0.05, "sigma_r": RANGE_SIGMA_M, "init": {"mode": "ring"}},
         "engagement": {"policy": "auto_engage"},  # streams without a pilot (the peer says OFFBOARD)
@@ -585,22 +593,25 @@ def measure_service(plan: Plan, progress: Any = None) -> tuple[dict[str, float],
 
 def measure_all(plan: Plan, progress: Any = None) -> tuple[dict[str, float], dict[str, Any]]:
     from rangeloc_mav.evaluation.bench_ekf import measure_ekf
-    from rangeloc_mav.evaluation.bench_guidance import measure_guidance
+    from rangeloc_mav.evaluation.bench_guidance import measure_guidance, measure_plan
 
     say = progress or (lambda _s: None)
     say("guidance law vs PSO vs brute force")
     g = measure_guidance(plan.guidance_repeats, plan.guidance_geometries, plan.guidance_reference)
+    say(f"plan decisions: {plan.plan_runs} runs each of paper.yaml and ring-start.yaml")
+    p = measure_plan(plan.plan_runs)
     say("EKF")
     e = measure_ekf(plan.ekf_repeats, plan.ekf_steps)
     say(f"offline closed loop: {plan.sim_runs} runs of paper.yaml")
     s = measure_sim(plan.sim_runs)
     svc, details = measure_service(plan, say)
     results: dict[str, float] = {k: float(g[k]) for k in ("heading_us", "pso_us", "brute_us", "pso_ratio")}
+    results["plan_p50_us"], results["plan_p99_us"] = p["plan_ring_p50_us"], p["plan_ring_p99_us"]
     results["ekf_us"] = e["ekf_us"]
     results["sim_steps_per_s"] = s["sim_steps_per_s"]
     results.update(svc)
     details = {"brute_ratio": float(g["brute_ratio"]), "filterpy_us": e.get("filterpy_us"),
-               "sim_steps": s["sim_steps"], "sim_wall_s": s["sim_wall_s"], **details}
+               "sim_steps": s["sim_steps"], "sim_wall_s": s["sim_wall_s"], **p, **details}
     return results, details
 
 
@@ -649,7 +660,10 @@ def format_table(report: dict[str, Any]) -> str:
                   f"(lost {d['e2e_loaded_lost']}) at {_fmt(d['load_msg_per_s'])} msg/s; loaded p50 "
                   f"{_fmt(d['e2e_p50_loaded_ms'])} ms, max {_fmt(d['e2e_max_loaded_ms'])} ms",
               f"  idle p99 over the first 15 s (ring bank) {_fmt(d['e2e_p99_first_15s_ms'])} ms, "
-              f"after {_fmt(d['e2e_p99_after_15s_ms'])} ms"]
+              f"after {_fmt(d['e2e_p99_after_15s_ms'])} ms; the service flies {SERVICE_STRATEGY}",
+              f"  plan on paper.yaml (band there: a prior) p50 {_fmt(d['plan_paper_p50_us'])} us, "
+              f"p99 {_fmt(d['plan_paper_p99_us'])} us; {d['plan_ring_decisions']:.0f} ring-start "
+              "decisions timed"]
     return "\n".join(lines)
 
 

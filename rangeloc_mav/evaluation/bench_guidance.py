@@ -106,3 +106,35 @@ def format_report(m: dict[str, float | str]) -> str:
             f"  brute / heading     {float(m['brute_ratio']):10.1f} x",
         ]
     )
+
+
+def measure_plan(runs: int = 2) -> dict[str, float]:
+    """p50 / p99 us of one `plan` decision, each timed alone, on the problems that closed-loop runs
+    of paper.yaml (a prior: plan is band there) and ring-start.yaml (only the decisions while the
+    ring bank's hypotheses are planned over, the expensive ones) posed; a fresh strategy replays
+    each run's problems in order (band keeps state)."""
+    from rangeloc_sim.scenario import load_scenario
+
+    from rangeloc_mav.evaluation.closed_loop import guidance_config, run_closed_loop
+    from rangeloc_mav.guidance.strategies import make_strategy
+    from rangeloc_mav.resources import config_file
+
+    out: dict[str, float] = {}
+    for name, key in (("paper.yaml", "paper"), ("ring-start.yaml", "ring")):
+        scenario = load_scenario(config_file("scenarios", name))
+        gcfg = guidance_config(scenario, "plan")
+        times: list[float] = []
+        for seed in range(runs):
+            rec = run_closed_loop(scenario, "plan", seed=seed, record_problems=True)
+            problems = [p for p, _ in rec.problems if key == "paper" or p.hypotheses is not None]
+            strategy = make_strategy(gcfg, np.random.default_rng(0))
+            strategy(problems[0])  # warm: lazy imports and caches
+            strategy = make_strategy(gcfg, np.random.default_rng(0))
+            for p in problems:
+                t0 = time.perf_counter_ns()
+                strategy(p)
+                times.append((time.perf_counter_ns() - t0) / 1e3)
+        out[f"plan_{key}_p50_us"] = float(np.percentile(times, 50))
+        out[f"plan_{key}_p99_us"] = float(np.percentile(times, 99))
+        out[f"plan_{key}_decisions"] = float(len(times))
+    return out
