@@ -47,7 +47,7 @@ engagement:
 
 safety:
   geofence_radius: 300.0         # m around home: outside it the service holds position
-  min_standoff: 5.0              # m: never fly closer to the target estimate than this
+  min_standoff: 5.0              # m (3-D): never close on the target inside this, by estimate or measured range
   max_data_age: 1.0              # s: older position or range data stops commanding
   link_timeout: 3.0              # s without an autopilot heartbeat = link lost
 

@@ -13,7 +13,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
 
@@ -34,7 +34,7 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp: Any, key: str) -> Any:
+def _coerce(value: Any, tp: Any, key: str, expert: bool = False) -> Any:
     """Check `value` against the annotation `tp`, converting ints to floats and lists to tuples."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
@@ -48,7 +48,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             if arg is type(None):
                 continue
             try:
-                return _coerce(value, arg, key)
+                return _coerce(value, arg, key, expert)
             except ConfigError as exc:
                 errors.append(str(exc))
         raise ConfigError(key, f"expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
@@ -59,7 +59,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(key, f"expected a mapping, got {value!r}")
-        return from_mapping(tp, value, key)
+        return from_mapping(tp, value, key, expert)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(key, f"expected a list, got {value!r}")
@@ -99,22 +99,30 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     return value
 
 
-def from_mapping(cls: type[T], data: dict[str, Any] | None, prefix: str = "") -> T:
-    """Build dataclass `cls` from a mapping; unknown keys and wrong types name the key."""
+def from_mapping(cls: type[T], data: dict[str, Any] | None, prefix: str = "", expert: bool = False) -> T:
+    """Build dataclass `cls` from a mapping; unknown keys and wrong types name the key.
+
+    A class's EXPERT fields (estimator constants with a measured reason, docs/estimator.md) are not
+    configuration: refused unless `expert` (the scenario files of offline studies)."""
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ConfigError(prefix, f"expected a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
+    experts = getattr(cls, "EXPERT", frozenset())
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for k in data:
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if k in experts and not expert:
+            raise ConfigError(key, "an expert constant of the estimator, not a configuration key "
+                                   "(its value and why: docs/estimator.md; a scenario file may set it)")
         if k not in names:
-            key = f"{prefix}.{k}" if prefix else str(k)
-            raise ConfigError(key, f"unknown key (known: {', '.join(sorted(names))})")
+            known = sorted(names - experts) if not expert else sorted(names)
+            raise ConfigError(key, f"unknown key (known: {', '.join(known)})")
     kwargs = {}
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         if f.name in data:
             key = f"{prefix}.{f.name}" if prefix else f.name
-            kwargs[f.name] = _coerce(data[f.name], hints[f.name], key)
+            kwargs[f.name] = _coerce(data[f.name], hints[f.name], key, expert)
     try:
         obj = cls(**kwargs)
     except ConfigError as exc:
@@ -191,6 +199,12 @@ class InitConfig:
     ring_min_turn: float = 1.0  # rad, spread of the observer's course before collapse
     reinit_mode: Literal["ring", "prior"] = "ring"  # how a failed filter restarts (prior needs position)
 
+    # Not configuration (issue 16): the ring bank's constants, each with its measured reason in
+    # docs/estimator.md; scenario files of offline studies may still set them.
+    EXPERT: ClassVar[frozenset[str]] = frozenset({
+        "ring_hypotheses", "ring_prune_weight", "ring_collapse_weight", "ring_velocity_sigma",
+        "ring_spacing_sigma", "ring_min_path_deviation", "ring_min_turn", "reinit_mode"})
+
     def __post_init__(self) -> None:
         require(self.position_sigma > 0, "position_sigma", "must be > 0")
         require(self.velocity_sigma > 0, "velocity_sigma", "must be > 0")
@@ -208,7 +222,7 @@ class EstimatorConfig:
     """The range-only EKF (constant-velocity target, white-noise acceleration)."""
 
     q: float = 0.05  # m^2/s^3, white-noise acceleration spectral density
-    sigma_r: float = 1.0  # m, range noise when the message carries none
+    sigma_r: float = 1.0  # m, range noise prior when the message carries none (learned online)
     gate_probability: float = 0.9999  # chi-square(1) quantile for the NIS gate
     max_consecutive_rejections: int = 20  # then the filter, not the sensor, is wrong: re-initialise
     converged_radius: float = 3.0  # m, position 1-sigma below which tracking is trustworthy
@@ -230,6 +244,16 @@ class EstimatorConfig:
     target_altitude: float = 0.0  # m above the local origin (home) of the target; ranges are slant ranges
     target_altitude_sigma: float = 2.0  # m, 1-sigma of target_altitude (terrain, antenna); folded into R
     init: InitConfig = field(default_factory=InitConfig)
+
+    # Not configuration (issue 16): what a user knows of the sensor and the target stays (the noise
+    # prior, the target's acceleration, the range limits, the geometry and the target's altitude,
+    # the start); the filter's mechanisms are constants, each with its measured reason in
+    # docs/estimator.md. Scenario files of offline studies may still set them.
+    EXPERT: ClassVar[frozenset[str]] = frozenset({
+        "gate_probability", "max_consecutive_rejections", "converged_radius", "max_position_sigma",
+        "max_predict_gap", "second_order", "iterations", "batch_window", "rejection_recovery",
+        "inflate_hold", "inflate_min_track", "inflate_revert", "consistency_window",
+        "consistency_nis", "widen_min_track"})
 
     def __post_init__(self) -> None:
         require(self.q >= 0 and math.isfinite(self.q), "q", "must be >= 0 and finite")
@@ -414,7 +438,7 @@ class SafetyConfig:
     """Rules that stop commanding."""
 
     geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds
-    min_standoff: float = 5.0  # m from the target estimate; inward velocity is removed inside it
+    min_standoff: float = 5.0  # m (3-D) from the target, by the estimate and the measured range (clearance)
     max_data_age: float = 1.0  # s, position or range data older than this stops commanding
     link_timeout: float = 3.0  # s without an autopilot HEARTBEAT = link lost
 

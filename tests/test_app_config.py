@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from rangeloc_mav.config import AppConfig, ConfigError, from_mapping, load_app_config
+from rangeloc_mav.config import AppConfig, ConfigError, EstimatorConfig, from_mapping, load_app_config
 from rangeloc_mav.service import config_docs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,6 +84,8 @@ def test_load_errors(tmp_path: Path) -> None:
 def _leaf_keys(cls: type, prefix: str = "") -> list[str]:
     out = []
     for f in dataclasses.fields(cls):
+        if f.name in getattr(cls, "EXPERT", frozenset()):  # constants, not configuration
+            continue
         value = getattr(cls(), f.name)
         if dataclasses.is_dataclass(value):
             out += _leaf_keys(type(value), f"{prefix}{f.name}.")
@@ -94,9 +96,24 @@ def _leaf_keys(cls: type, prefix: str = "") -> list[str]:
 
 def test_configuration_reference_lists_every_key_and_is_current() -> None:
     doc = (REPO / "docs" / "configuration.md").read_text()
+    estimator = [k for k in _leaf_keys(AppConfig) if k.startswith("estimator.")]
+    assert len(estimator) <= 12, estimator  # issue 16: what a user knows of the sensor and target
     for key in _leaf_keys(AppConfig):
         assert f"| `{key}` |" in doc, f"{key} missing from docs/configuration.md"
     assert doc == config_docs.render(), (
         "docs/configuration.md is stale: python -m rangeloc_mav.service.config_docs --write")
     blank = [key for key, _type, _default, meaning in config_docs.rows() if not meaning.strip()]
     assert blank == [], f"no trailing comment (the meaning column) in config.py for {blank}"
+
+
+def test_an_expert_constant_in_the_service_config_is_refused_by_name() -> None:
+    """The estimator's expert constants are not configuration: the service names the key and the
+    page that explains it; a scenario (an offline study) may still set one."""
+    for key, value in (("gate_probability", 0.99), ("init", {"ring_hypotheses": 8})):
+        with pytest.raises(ConfigError) as err:
+            from_mapping(AppConfig, {"estimator": {key: value}})
+        assert "expert constant" in str(err.value) and "docs/estimator.md" in str(err.value)
+        assert err.value.key.startswith("estimator.")
+    study = from_mapping(EstimatorConfig, {"gate_probability": 0.99, "init": {"ring_hypotheses": 8}},
+                         "estimator", expert=True)
+    assert study.gate_probability == 0.99 and study.init.ring_hypotheses == 8

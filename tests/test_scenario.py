@@ -56,7 +56,7 @@ def test_app_sections_validate_with_the_app() -> None:
     from rangeloc_mav import config
     for f in FILES:
         sc = load_scenario(f)
-        config.from_mapping(config.EstimatorConfig, sc.estimator, "estimator")
+        config.from_mapping(config.EstimatorConfig, sc.estimator, "estimator", expert=True)  # a study may
         config.from_mapping(config.GuidanceConfig, sc.guidance, "guidance")
 
 

@@ -225,7 +225,8 @@ def check_spec(spec: CampaignSpec) -> None:
         for key in ("position", "velocity"):
             require(key not in init, f"estimator.init.{key}",
                     "drawn by the simulator from the truth and the sigmas; leave it out")
-    from_mapping(EstimatorConfig, estimator_section(spec, spec.sensor.sigma[0]), "estimator")  # type: ignore[index]
+    from_mapping(EstimatorConfig, estimator_section(spec, spec.sensor.sigma[0]), "estimator",
+                 expert=True)  # type: ignore[index]
     v = spec.vehicle
     g = {**spec.guidance, "speed": v.speed[0], "max_turn_rate": v.max_turn_rate[0]}  # type: ignore[index]
     from_mapping(GuidanceConfig, g, "guidance")

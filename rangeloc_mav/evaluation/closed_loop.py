@@ -75,7 +75,7 @@ def estimator_config(scenario: Scenario, world: World | None = None) -> Estimato
     section sets it; the target's altitude only ever comes from the section.
     """
     data = {"range_geometry": scenario.sensor.geometry, **scenario.estimator}
-    base = from_mapping(EstimatorConfig, data, "estimator")  # validate before drawing
+    base = from_mapping(EstimatorConfig, data, "estimator", expert=True)  # validate before drawing
     if world is None or base.init.mode != "prior":
         return base
     init = dict(data.get("init") or {})
@@ -88,7 +88,7 @@ def estimator_config(scenario: Scenario, world: World | None = None) -> Estimato
     init["position"] = [pn + ps * d[0], pe + ps * d[1]]
     init["velocity"] = [vn + vs * d[2], ve + vs * d[3]]
     data["init"] = init
-    return from_mapping(EstimatorConfig, data, "estimator")
+    return from_mapping(EstimatorConfig, data, "estimator", expert=True)
 
 
 def true_process_q(scenario: Scenario, cfg: EstimatorConfig) -> tuple[float, str]:

@@ -25,12 +25,13 @@ import numpy as np
 
 MEDIAN_SAMPLES = 5  # ranges in the median (10 Hz: 0.5 s; two outliers in five cannot move it)
 CLEARANCE_SIGMAS = 2.0  # the measured distance is taken this many range sigmas short
-RATE_WINDOW_S = 1.0  # s of ranges in the closing-rate fit
+RATE_WINDOWS_S = (1.0, 3.0)  # s of ranges in the closing-rate fits: a fast pass, a slow walk-in
 RATE_MIN_SAMPLES = 4  # fewer ranges in the window: no rate, no scaling
 RATE_SIGMAS = 2.0  # a fitted closing rate counts only beyond this many of its own sigmas
-STILL_SPEED = 0.5  # m/s: an inward speed below this is no reason to stop before fleeing
+FLEE_MAX_THETA = math.pi / 2  # rad: the estimate's direction is used only if known this well (2 sigma)
+DISTRUST_S = 1.0  # s after a stop for an unexplained closing during which the direction is unknown
+STILL_SPEED = 0.5  # m/s: below this the observer is still (moving inward slower: no stop first)
 STILL_RATE_SIGMAS = 3.0  # a still observer flees a range closing beyond this many sigmas
-FLEE_MAX_THETA = 1.0  # rad: flee along the estimate's direction only if known this well (2 sigma)
 TARGET_SPEED_MARGIN = 2.0  # m/s over the estimated target speed that a closing may be explained by
 CONSISTENT_SIGMAS = 3.0  # the estimate's distance within this many sigmas of the measured range
 
@@ -81,46 +82,59 @@ class Clearance:
 
 
 class RangeClearance:
-    """The clearance rule's state: the last second of measured ranges. Pure and synchronous."""
+    """The clearance rule's state: the last seconds of measured ranges (with the observer's
+    velocity at each), and whether the estimate's direction was lately contradicted by them.
+    Pure and synchronous."""
 
     def __init__(self, min_standoff: float, horizon_s: float = 1.0) -> None:
         self.min_standoff = min_standoff
         self.horizon_s = horizon_s
-        self._ranges: deque[tuple[float, float]] = deque()
+        self._ranges: deque[tuple[float, float, float, float]] = deque()  # t, range, own vn, ve
+        self._distrust_until = -math.inf  # the estimate's direction was contradicted: ignore it
 
     def reset(self) -> None:
         self._ranges.clear()
+        self._distrust_until = -math.inf
 
-    def observe(self, time_s: float, range_m: float) -> None:
+    def observe(self, time_s: float, range_m: float, own_velocity: tuple[float, float] = (0.0, 0.0)) -> None:
         """Every range received, accepted by the estimator or not (a gate fooled by a wrong
-        estimate rejects exactly the ranges that say the target is near)."""
-        if not math.isfinite(range_m) or range_m < 0:
+        estimate rejects exactly the ranges that say the target is near), with the observer's
+        velocity then."""
+        if not math.isfinite(range_m) or range_m < 0 or not all(map(math.isfinite, own_velocity)):
             return
         if self._ranges and time_s < self._ranges[-1][0]:
-            self._ranges.clear()  # a new clock
-        self._ranges.append((time_s, range_m))
-        while self._ranges and self._ranges[0][0] < time_s - RATE_WINDOW_S:
+            self.reset()  # a new clock
+        self._ranges.append((time_s, range_m, own_velocity[0], own_velocity[1]))
+        while self._ranges and self._ranges[0][0] < time_s - RATE_WINDOWS_S[-1]:
             self._ranges.popleft()
 
     def measured_distance(self, sigma: float) -> float:
         """The median of the last ranges less CLEARANCE_SIGMAS sigmas (inf with no range)."""
         if not self._ranges:
             return math.inf
-        last = [r for _, r in list(self._ranges)[-MEDIAN_SAMPLES:]]
+        last = [p[1] for p in list(self._ranges)[-MEDIAN_SAMPLES:]]
         return max(float(np.median(last)) - CLEARANCE_SIGMAS * sigma, 0.0)
 
-    def closing_rate(self, sigma: float) -> tuple[float, float]:
-        """The range's closing speed over the window and its 1-sigma (m/s, > 0 closing); (0, inf)
-        with too few ranges."""
-        if len(self._ranges) < RATE_MIN_SAMPLES:
-            return 0.0, math.inf
-        t = np.array([p[0] for p in self._ranges])
-        r = np.array([p[1] for p in self._ranges])
-        tc = t - t.mean()
-        stt = float(tc @ tc)
-        if stt <= 0.0:
-            return 0.0, math.inf
-        return -float(tc @ (r - r.mean())) / stt, sigma / math.sqrt(stt)
+    def closing_rate(self, sigma: float) -> tuple[float, float, tuple[float, float]]:
+        """The range's closing speed and its 1-sigma (m/s, > 0 closing), of the fits over each of
+        RATE_WINDOWS_S the most significant, and the observer's mean velocity over that window;
+        (0, inf, (0, 0)) with too few ranges."""
+        best: tuple[float, float, tuple[float, float]] = (0.0, math.inf, (0.0, 0.0))
+        if not self._ranges:
+            return best
+        now = self._ranges[-1][0]
+        for window in RATE_WINDOWS_S:
+            pts = np.array([p for p in self._ranges if p[0] >= now - window])
+            if len(pts) < RATE_MIN_SAMPLES:
+                continue
+            tc = pts[:, 0] - pts[:, 0].mean()
+            stt = float(tc @ tc)
+            if stt <= 0.0:
+                continue
+            rate, rate_sigma = -float(tc @ (pts[:, 1] - pts[:, 1].mean())) / stt, sigma / math.sqrt(stt)
+            if rate / rate_sigma > best[0] / best[1]:
+                best = (rate, rate_sigma, (float(pts[:, 2].mean()), float(pts[:, 3].mean())))
+        return best
 
     def apply(
         self,
@@ -143,54 +157,66 @@ class RangeClearance:
         command_speed = math.hypot(*velocity)
         dn, de = observer[0] - target[0], observer[1] - target[1]
         dh = math.hypot(dn, de)
-        # The estimate gives a direction only while it agrees with the measured range.
+        now = self._ranges[-1][0] if self._ranges else -math.inf
+        # The estimate gives a direction while it agrees with the measured range, is sharp enough
+        # (2 sigma of position within FLEE_MAX_THETA of bearing) and was not lately contradicted.
         median = measured + CLEARANCE_SIGMAS * sigma
-        consistent = (dh > 0.0 and math.isfinite(dh) and abs(median - math.hypot(dh, height))
-                      <= CONSISTENT_SIGMAS * math.hypot(sigma, position_sigma))
-        vt = target_velocity if consistent and all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
-        # (a) and (b) act on the observer's own velocity: a target velocity from a fresh or wrong
-        # estimate would be followed into the target. A target closing on us is (c)'s.
-        v = velocity
+        agrees = abs(median - math.hypot(dh, height)) <= CONSISTENT_SIGMAS * math.hypot(sigma, position_sigma)
+        known = (dh > 0.0 and math.isfinite(dh) and agrees
+                 and CLEARANCE_SIGMAS * position_sigma < FLEE_MAX_THETA * dh)
+        trusted = known and now >= self._distrust_until
+        # a still observer that the target closes on flees along any direction known to 1 sigma
+        rough = agrees and dh > 0.0 and position_sigma < FLEE_MAX_THETA * dh and now >= self._distrust_until
+        # (a) and (b) act on the velocity relative to the target when the direction is trusted
+        # (the observer backs away from a target walking at it), on its own velocity otherwise: a
+        # target velocity from a fresh or wrong estimate would be followed into the target.
+        vt = target_velocity if trusted and all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
+        v = (velocity[0] - vt[0], velocity[1] - vt[1])
         limited = None
-        if consistent:  # (a) no inward speed along the estimate's direction beyond the allowed
+        if trusted:  # (a) no inward speed along the estimate's direction beyond the allowed
             v, by_estimate = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height)
             v, by_range = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height,
                                          distance=measured)
             limited = "estimate" if by_estimate else "measured range" if by_range else None
-        # (b) the direction is only known to within theta (not at all if inconsistent): bound the
+        # (b) the direction is only known to within theta (not at all if not trusted): bound the
         #     closing speed over every direction within theta and scale the velocity down to it
         d = math.sqrt(max(measured * measured - height * height, 0.0))
-        if consistent:
+        if trusted:
             d = min(d, dh)
         allowed = max(0.0, d - standoff_h) / self.horizon_s  # horizontal closing speed, m/s
         speed = math.hypot(*v)
         if speed > allowed:
-            theta = min(CLEARANCE_SIGMAS * position_sigma / dh, math.pi) if consistent else math.pi
+            theta = CLEARANCE_SIGMAS * position_sigma / dh if trusted else math.pi
             phi = math.acos(max(-1.0, min(1.0, -(v[0] * dn + v[1] * de) / (speed * dh)))) if dh > 0 else 0.0
             closing = speed * math.cos(max(phi - theta, 0.0)) if phi - theta < math.pi / 2 else 0.0
             if closing > allowed:
                 k = allowed / closing
-                v, limited = (v[0] * k, v[1] * k), "estimate" if consistent and d == dh else "measured range"
-        # (c) the ranges themselves: closing faster than allowed. Stop; but fly straight away from
-        #     the estimate at the commanded speed if its direction is known (agrees with the range,
-        #     within FLEE_MAX_THETA) and explains the closing (our motion along it plus the target's
-        #     estimated speed), or if we are still and it closes anyway. Moving inward, stop first:
-        #     a multicopter stops in a step, a turn at speed is an arc.
+                v, limited = (v[0] * k, v[1] * k), "estimate" if trusted and d == dh else "measured range"
+        v = (v[0] + vt[0], v[1] + vt[1])
+        # (c) the ranges themselves close faster than allowed. If the estimate foresaw it (our mean
+        #     velocity over the fit's window toward it, plus its speed, up to TARGET_SPEED_MARGIN),
+        #     fly straight away from it (moving inward, stop first: a multicopter stops in a step,
+        #     a turn at speed is an arc). If not, its direction is wrong: stop, and distrust it.
         allowed_3d = max(0.0, measured - self.min_standoff) / self.horizon_s
-        closing_3d, rate_sigma = self.closing_rate(sigma)
+        closing_3d, rate_sigma, mean_own = self.closing_rate(sigma)
         if closing_3d > allowed_3d + RATE_SIGMAS * rate_sigma:
             v, limited = (0.0, 0.0), "measured range"
-            if consistent:
+            explained = False
+            if rough:
                 un, ue = dn / dh, de / dh
-                own_outward = own_velocity[0] * un + own_velocity[1] * ue
-                explained = math.hypot(*vt) - own_outward + TARGET_SPEED_MARGIN + RATE_SIGMAS * rate_sigma
-                known = CLEARANCE_SIGMAS * position_sigma < FLEE_MAX_THETA * dh
-                # still, and the range closes anyway: the target comes at us; the estimate's
-                # direction, however rough, is the only one we have
+                tv = target_velocity if all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
+                rel = (mean_own[0] - tv[0], mean_own[1] - tv[1])
+                foreseen = -(rel[0] * un + rel[1] * ue) * dh / math.hypot(dh, height)
+                explained = closing_3d <= foreseen + TARGET_SPEED_MARGIN + RATE_SIGMAS * rate_sigma
+                # still, and it closes beyond doubt: the target comes at us, whatever the window
+                # of the fit held before we stopped
                 still = (math.hypot(*own_velocity) < STILL_SPEED
                          and closing_3d > STILL_RATE_SIGMAS * rate_sigma)
-                if still or (known and closing_3d <= explained and own_outward >= -STILL_SPEED):
+                outward = own_velocity[0] * un + own_velocity[1] * ue
+                if still or (trusted and explained and outward >= -STILL_SPEED):
                     v = (un * command_speed, ue * command_speed)
+            if not explained and math.hypot(*own_velocity) >= STILL_SPEED:
+                self._distrust_until = now + DISTRUST_S  # we moved, and it closed unforeseen
         if limited is None:
             return Clearance(velocity)
         speed = math.hypot(*v)

@@ -53,7 +53,10 @@ def rows(cls: type = AppConfig, prefix: str = "") -> list[tuple[str, str, str, s
     hints = typing.get_type_hints(cls)
     notes = _comments(cls)
     out: list[tuple[str, str, str, str]] = []
+    experts = getattr(cls, "EXPERT", frozenset())
     for f in dataclasses.fields(cls):
+        if f.name in experts:  # constants, not configuration (docs/estimator.md)
+            continue
         key = f"{prefix}{f.name}"
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
