@@ -118,7 +118,7 @@ class Localiser:
 
     def step(self, measurement: RangeMeasurement, own: OwnState) -> StepResult:
         """Use one range taken at `own.time_s` from `own.position`; return the next command."""
-        self.clearance.observe(measurement.time_s, measurement.range_m)
+        self.clearance.observe(measurement.time_s, measurement.range_m, own.velocity)
         update = self.tracker.process(measurement, own.ned)
         est = update.estimate
         if est is None or not est.healthy:
