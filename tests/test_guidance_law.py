@@ -175,8 +175,61 @@ def coarse_heading(g, ends: bool = False) -> float:
     return float(prev + off[int(np.argmax(_j_bearing(prev + off, rel, tstep, speed * dt)))])
 
 
+LOCAL = 1e-3  # rad: the neighbourhood in which a tie's heading must be a local maximum of J
+
+
+def local_rise(g, heading: float) -> float:
+    """How much J rises within LOCAL rad (at most 1 % of the arc) of `heading` on the arc (dense
+    samples, the best polished): ~0 at a local maximum of J."""
+    rel, tstep, prev, speed, dt, _rate = g
+    s = speed * dt
+    lo, hi = _arc(g)
+    w = min(LOCAL, (hi - lo) / 100.0)
+    o = math.remainder(heading - prev, 2.0 * PI)
+    a, b = o - w, o + w
+    if g[5] * g[4] < PI:
+        a, b = max(a, lo), min(b, hi)
+    off = np.linspace(a, b, 65)
+    j = _j_bearing(prev + off, rel, tstep, s)
+    i = int(np.argmax(j))
+    best = max(float(j[i]), _golden_max(lambda x: float(_j_bearing(prev + x, rel, tstep, s)),
+                                        off[max(i - 1, 0)], off[min(i + 1, len(off) - 1)]))
+    return best - float(_j_bearing(heading, rel, tstep, s))
+
+
 def fails(g, j_best: float, heading: float) -> bool:
-    return j_best - float(_j_bearing(heading, g[0], g[1], g[3] * g[4])) > tolerance(j_best)
+    """The rule the law is held to on the counted geometries, and the mutants on the same ones. A J
+    loss within 1e-9 of the best J (relative) passes. Below J = 1e-3 a loss up to tolerance() = 1e-12
+    (absolute, the law's tie tolerance) passes only where it can be a tie in the law's sense, a choice
+    between the law's candidates: prev itself, an arc end, or a local maximum of J inside the arc.
+    A heading merely on the flat shoulder of a far peak, 5e-4 rad off it, also loses less than 1e-12
+    (J ~ 1e-7): the absolute floor alone passed a 9-point search wherever one of its points fell that
+    close, which hypothesis's aligned angles (0, +-pi for both the line of sight and prev) made happen
+    on 4 % of the geometries."""
+    j = float(_j_bearing(heading, g[0], g[1], g[3] * g[4]))
+    loss = j_best - j
+    if loss <= REL_LOSS * j_best:
+        return False
+    if loss > tolerance(j_best):
+        return True
+    off = abs(math.remainder(heading - g[2], 2.0 * PI))
+    half = g[5] * g[4]
+    if off <= 1e-12 or (half < PI and off >= half - 1e-12):
+        return False
+    return local_rise(g, heading) > REL_LOSS * j
+
+
+def optimum_at_an_arc_end(g, j_best: float) -> bool:
+    """An arc end is an optimum by the rule above (fails() passes it): the turn limit binds, or the
+    optimum lies within the tolerance of an arc end (a flat peak J = 1 a few microradians inside it).
+    A search whose points include the arc's ends then holds an optimum by construction: such a
+    geometry cannot tell it from the law. Judged by the oracle and the rule, not by decide_heading's
+    turn_limited (which compares J with an absolute 1e-9 and so calls an arc-end optimum with J below
+    ~1e-9 interior)."""
+    if g[5] * g[4] >= PI:
+        return False
+    lo, hi = _arc(g)
+    return not fails(g, j_best, g[2] + lo) or not fails(g, j_best, g[2] + hi)
 
 
 def run_regime(rates, examples: int, free_range: bool = False) -> list[tuple[tuple, float, float]]:
@@ -201,14 +254,27 @@ def counted(seen) -> list[tuple[tuple, float, float]]:
     return [(g, jb, jw) for g, jb, jw in seen if jb - jw > 1e3 * tolerance(jb)]
 
 
-# 10,000 counted geometries in all (at least 3,334 per turn-rate regime, each regime on its own), and
-# on the same geometries both mutants must fail on at least 99 % of them.
+# 10,000 counted geometries in all (at least 3,334 per turn-rate regime, each regime on its own). On
+# the counted geometries the law passes fails()' rule everywhere, and the three mutants must fail it on
+# at least 99 %: the worst heading and the 9-point search (cell centres) on all of them, the 9-point
+# search with the arc's ends on all but those where an arc end is an optimum (counted, printed).
 REGIMES = {
     "small": (log_uniform(1e-3, 0.5), 4_300),  # half-arc from 1e-5 rad: the turn limit binds
     "large": (log_uniform(0.5, 40.0), 3_500),
     "unlimited": (st.just(math.inf), 3_400),
 }
 PER_REGIME = 3_334
+MUTANT_FAILS = 0.99
+
+
+def mutant_failure_rates(cov) -> tuple[float, float, float, int]:
+    """(worst, coarse, coarse with ends) failure fractions on the counted geometries, and how many
+    geometries were left out of the last one's denominator (an arc end is the exact optimum)."""
+    worst = sum(fails(g, jb, worst_heading(g)) for g, jb, _ in cov) / len(cov)
+    coarse = sum(fails(g, jb, coarse_heading(g)) for g, jb, _ in cov) / len(cov)
+    open_arc = [(g, jb) for g, jb, _ in cov if not optimum_at_an_arc_end(g, jb)]
+    ends = sum(fails(g, jb, coarse_heading(g, ends=True)) for g, jb in open_arc) / max(len(open_arc), 1)
+    return worst, coarse, ends, len(cov) - len(open_arc)
 
 
 @pytest.mark.parametrize("regime", list(REGIMES))
@@ -216,17 +282,69 @@ def test_law_matches_dense_search_and_mutants_do_not(regime: str) -> None:
     rates, examples = REGIMES[regime]
     seen = run_regime(rates, examples)
     cov = counted(seen)
-    worst = sum(fails(g, jb, worst_heading(g)) for g, jb, _ in cov) / len(cov)
-    coarse = sum(fails(g, jb, coarse_heading(g)) for g, jb, _ in cov) / len(cov)
-    interior = [(g, jb) for g, jb, _ in cov if not decide_heading(*g).turn_limited]
-    ends_fail = sum(fails(g, jb, coarse_heading(g, ends=True)) for g, jb in interior)
-    coarse_ends = ends_fail / max(len(interior), 1)
-    print(f"{regime}: {len(seen)} geometries, {len(cov)} counted; the worst-heading mutant fails "
-          f"{worst:.2%}, the 9-point search {coarse:.2%} (ends included: {coarse_ends:.2%} of the "
-          f"{len(interior)} with an interior optimum; it is right on turn-limited ones)")
+    law_misses = [(g, jb) for g, jb, _ in cov if fails(g, jb, optimal_heading(*g))]
+    worst, coarse, ends, at_end = mutant_failure_rates(cov)
+    print(f"{regime}: {len(seen)} geometries, {len(cov)} counted, the law fails on {len(law_misses)}; "
+          f"the worst-heading mutant fails {worst:.2%}, the 9-point search {coarse:.2%}, with the arc "
+          f"ends {ends:.2%} of the {len(cov) - at_end} where no arc end is an optimum ({at_end} left "
+          f"out: there its points hold one)")
     assert len(cov) >= PER_REGIME, (len(seen), len(cov))
-    assert worst >= 0.99 and coarse >= 0.99, (worst, coarse)
-    assert not interior or coarse_ends >= 0.85, coarse_ends
+    assert law_misses == [], law_misses[:5]
+    assert worst >= MUTANT_FAILS and coarse >= MUTANT_FAILS, (worst, coarse)
+    # With the turn limit binding on nearly every small-rate geometry, the ends-included search is judged
+    # there on a few dozen (32-67, depending on the examples), where one coincidence is 1.5-3 %: at most
+    # 1 %, or one geometry.
+    n_open = len(cov) - at_end
+    assert (1.0 - ends) * n_open <= max((1.0 - MUTANT_FAILS) * n_open, 1.0) + 1e-9, (ends, n_open)
+    if regime == "unlimited":
+        assert at_end == 0  # no arc, no ends: nothing left out
+
+
+def test_the_tie_rule_rejects_a_heading_on_a_far_peaks_shoulder() -> None:
+    """2,000 steps out, prev along the line of sight: the 9-point search's point at 90 deg lies 5e-4 rad
+    off the tangent optimum and loses 6e-14 of J = 2.5e-7 (2.5e-7 relative), within the absolute
+    1e-12 floor. The old rule passed it; fails() rejects it (not a local maximum, not prev, not an arc
+    end); the law still passes."""
+    g = ((2000.0, 0.0), (0.0, 0.0), 0.0, 1.0, 1.0, math.inf)
+    j_best, _ = _check_against_oracle(g)
+    h = coarse_heading(g, ends=True)
+    loss = j_best - float(_j_bearing(h, g[0], g[1], 1.0))
+    assert REL_LOSS * j_best < loss <= tolerance(j_best)
+    assert fails(g, j_best, h)
+    assert not fails(g, j_best, optimal_heading(*g))
+
+
+@pytest.mark.xfail(strict=True, reason="the law's tie-breaking chains ties (guidance/law.py: each "
+                   "candidate is compared with the best so far): it can lose more than its 1e-12 tie "
+                   "tolerance; remove this mark when the law compares with the best J of all candidates")
+def test_chained_ties_keep_the_loss_within_the_tie_tolerance() -> None:
+    """Found by the property test, [large], in an invocation whose loaded modules gave hypothesis other
+    constants to draw from (pytest tests/test_guidance_law.py tests/test_security.py): a stationary
+    target 103 m south, the heading 1 mrad off straight at it, 0.01 rad of turn. The arc's ends have
+    J = 7.7e-13 and 1.14e-12, prev 8.8e-15. Each neighbouring pair lies within the law's 1e-12 tie
+    tolerance, the best and prev do not; the law compares each candidate with the best so far, so the
+    lower end ties with the upper one, prev then ties with the lower end and wins (nearest prev), and
+    the law loses 1.13e-12 of J, more than its tie tolerance (README: "absolute 1e-12, the law's tie
+    tolerance, below J = 1e-3")."""
+    g = ((102.87266719536797, 0.0), (0.0, 0.0), -3.140625, 1.0, 0.01, 1.0)
+    _check_against_oracle(g)
+
+
+def test_only_an_arc_end_optimum_is_left_out_of_the_ends_mutants_denominator() -> None:
+    """The exclusion is the turn limit binding, nothing wider: an interior optimum is kept (and the
+    ends-included search fails there), an arc-end one is left out, including one with J ~ 1e-8, which
+    decide_heading's absolute 1e-9 calls not turn-limited."""
+    free = ((300.0, -400.0), (0.5, 0.3), -1.5, 20.0, 0.1, 20.0)  # half-arc 2 rad, optimum -2.50
+    j_free, _ = _check_against_oracle(free)
+    assert not optimum_at_an_arc_end(free, j_free) and fails(free, j_free, coarse_heading(free, ends=True))
+    away = wrap_angle(decide_heading(*free[:5], math.inf).heading + PI / 2)
+    lim = ((300.0, -400.0), (0.5, 0.3), away, 20.0, 0.1, 0.1)
+    j_lim, _ = _check_against_oracle(lim)
+    assert optimum_at_an_arc_end(lim, j_lim) and not fails(lim, j_lim, coarse_heading(lim, ends=True))
+    tiny = ((-7080.330867854701, -5460.442850139506), (0.9289989191564351, 0.0), -2.985453562843845,
+            0.5599006986712509, 0.738848660878434, 1.0)  # found by the property test: J = 1.1e-8
+    j_tiny, _ = _check_against_oracle(tiny)
+    assert j_tiny < 1e-7 and optimum_at_an_arc_end(tiny, j_tiny) and not decide_heading(*tiny).turn_limited
 
 
 @settings(max_examples=1_000, deadline=None, derandomize=True)

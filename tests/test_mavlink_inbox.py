@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import socket
 import statistics
 import threading
@@ -189,17 +190,29 @@ def test_blocked_loop_delivers_every_range_and_drops_old_telemetry() -> None:
         tel = [msg.time_boot_ms for msg in got if msg.get_type() == "ATTITUDE"]
         print(f"\n{n_tel} telemetry + {N_RANGES} ranges: {len(tel)} telemetry delivered, "
               f"{st.telemetry_dropped} dropped, inbox peak {st.inbox_peak} (bound {BOUND}, hard {HARD})")
-        assert ranges == list(range(1, N_RANGES + 1))  # every range, in order
-        assert st.priority_dropped == 0
-        # Telemetry was dropped by the rule, counted, and the kernel dropped nothing.
-        assert st.telemetry_dropped >= n_tel // 2
-        assert len(tel) + st.telemetry_dropped == n_tel
-        # Oldest first: #0 is handled alone before the backlog is seen (the drain reads the socket
-        # after processing); #1 is then the oldest waiting and goes; the newest stays.
-        assert tel == sorted(tel) and tel[-1] == n_tel - 1 and 1 not in tel
-        assert st.inbox_peak <= HARD  # memory bounded: never more than the hard cap waiting
+        check_blocked_loop(ranges, tel, st, n_tel)
+        # The check can fail: the ranges a rule without priority delivered (run once as a mutant:
+        # [2, 5, 10, 15, 20]), and drops that were not counted, are rejected.
+        with pytest.raises(AssertionError, match="every range"):
+            check_blocked_loop([2, 5, 10, 15, 20], tel, st, n_tel)
+        with pytest.raises(AssertionError, match="delivered"):
+            uncounted = dataclasses.replace(st, telemetry_dropped=st.telemetry_dropped - 1)
+            check_blocked_loop(ranges, tel, uncounted, n_tel)
 
     run(main())
+
+
+def check_blocked_loop(ranges: list[int], tel: list[int], st: Any, n_tel: int) -> None:
+    assert ranges == list(range(1, N_RANGES + 1)), f"not every range, in order: {ranges}"
+    assert st.priority_dropped == 0
+    # Telemetry was dropped by the rule, counted, and the kernel dropped nothing.
+    assert st.telemetry_dropped >= n_tel // 2
+    assert len(tel) + st.telemetry_dropped == n_tel, \
+        f"{len(tel)} delivered + {st.telemetry_dropped} dropped != {n_tel} sent"
+    # Oldest first: #0 is handled alone before the backlog is seen (the drain reads the socket
+    # after processing); #1 is then the oldest waiting and goes; the newest stays.
+    assert tel == sorted(tel) and tel[-1] == n_tel - 1 and 1 not in tel
+    assert st.inbox_peak <= HARD  # memory bounded: never more than the hard cap waiting
 
 
 def test_a_lone_range_is_handled_in_the_next_loop_iteration() -> None:

@@ -155,9 +155,12 @@ class ServiceProcess:
         return self.proc.pid
 
     def log(self) -> str:
-        self._stderr.flush()
-        self._stderr.seek(0)
-        return self._stderr.read().decode(errors="replace")
+        """Everything the service printed so far. Read with pread: the service writes through the same
+        open file description, so a seek(0) here would move its write offset too, and a line it wrote
+        meanwhile would overwrite the start of the log (seen with a service that logged an ERROR per
+        tlog record: the first line, the one waited for, was gone)."""
+        fd = self._stderr.fileno()
+        return os.pread(fd, os.fstat(fd).st_size, 0).decode(errors="replace")
 
     def rss(self) -> int:
         return int(psutil.Process(self.pid).memory_info().rss)

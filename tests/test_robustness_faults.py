@@ -9,6 +9,7 @@ import contextlib
 import copy
 import itertools
 import math
+import os
 import random
 import re
 import subprocess
@@ -126,6 +127,21 @@ def test_link_loss_5s_no_stale_commands_resume_per_policy(tmp_path: Path, resume
             check_link_loss([*recs, sp], dur=dur, rate=rate, max_age=max_age, margin=5.0 / rate, resume=False)
 
 
+def check_reboot(s: dict[str, Any], before: list[Any], after: list[Any], radius: float) -> None:
+    """The tracker re-initialised on the new clock (not just re-stamped): the reason is counted, the
+    pose history started again, and the first estimate on the new clock is a fresh, unconverged one.
+    (That the pose history is really cleared, not only counted, is shown in process:
+    tests/test_robustness_input.py::test_reboot_clears_the_pose_history_and_restarts_the_estimator.)"""
+    assert before and after, "no estimates after the reboot: the new autopilot's ranges never arrived"
+    assert after[0].time_s < before[-1].time_s  # the new boot clock
+    assert s["estimator"]["reinit_reasons"].get("time went backwards", 0) >= 1, \
+        f"no 'time went backwards' re-initialisation: {s['estimator']}"
+    assert s["position_resets"].get("time went backwards", 0) >= 1, s["position_resets"]
+    first_new = next(e for e in after if e.time_s < before[-1].time_s)
+    assert not first_new.converged and first_new.position_sigma_m > radius, first_new
+    assert all(math.isfinite(e.position[0]) and math.isfinite(e.position[1]) for e in after)
+
+
 def test_autopilot_reboot(tmp_path: Path) -> None:
     """The stub process is killed and a new one starts on the same port (time_boot_ms restarts at 0,
     new source port): the service relocks on the new autopilot after link_timeout of silence, the
@@ -154,16 +170,13 @@ def test_autopilot_reboot(tmp_path: Path) -> None:
     ests = _estimates(tlog_records(tmp_path))
     before = [e for t, e in ests if t / 1e6 < t_kill]
     after = [e for t, e in ests if t / 1e6 > t_kill]
-    assert before and after, "no estimates after the reboot: the new autopilot's ranges never arrived"
-    assert after[0].time_s < before[-1].time_s  # the new boot clock
-    # The tracker re-initialised on the new clock (not just re-stamped): the reason is counted, the
-    # pose history started again, and the first estimate on the new clock is a fresh, unconverged one.
-    assert s["estimator"]["reinit_reasons"].get("time went backwards", 0) >= 1, s["estimator"]
-    assert s["position_resets"].get("time went backwards", 0) >= 1, s["position_resets"]
-    first_new = next(e for e in after if e.time_s < before[-1].time_s)
     radius = cfg["estimator"].get("converged_radius", 3.0)
-    assert not first_new.converged and first_new.position_sigma_m > radius, first_new
-    assert all(math.isfinite(e.position[0]) and math.isfinite(e.position[1]) for e in after)
+    check_reboot(s, before, after, radius)
+    # The check can fail: the summary of a tracker that only re-stamped its state on the new clock (run
+    # once as a mutant: no "time went backwards" re-initialisation, an inconsistency restart instead).
+    est = {**s["estimator"], "reinit_reasons": {"inconsistent: mean NIS 3.1 over the last 20 ranges": 1}}
+    with pytest.raises(AssertionError, match="time went backwards"):
+        check_reboot({**s, "estimator": est}, before, after, radius)
     # The rebooted vehicle is never put into OFFBOARD by the service.
     rows = truth_rows(tmp_path / "truth2.csv")
     assert rows and all(r["mode"] != "OFFBOARD" for r in rows)
@@ -289,11 +302,60 @@ def test_estimator_divergence_on_nonsense_ranges(tmp_path: Path) -> None:
     assert len(got) > 30 and all(_setpoint_finite(m) for _, m in got)
 
 
-def test_sigkill_tlog_reads_back_to_1s_before(tmp_path: Path) -> None:
-    """SIGKILL while tracking: the tlog reads back (our reader and mavutil) up to at most 1 s before
-    the kill (the flush timer's interval; 0.1 s allowed for scheduling)."""
+FLUSH_SLACK_S = 1.1  # the flush timer's 1 s interval and 0.1 s of scheduling slack
+
+
+@pytest.mark.parametrize("traffic", ["tracking", "quiet"])
+def test_sigkill_tlog_reads_back_to_1s_before(tmp_path: Path, traffic: str) -> None:
+    """SIGKILL: the tlog reads back (our reader and mavutil) up to at most 1 s before the kill (the
+    flush timer's interval; 0.1 s allowed for scheduling, plus what the service waited for a CPU).
+
+    tracking: the stub's flight; the last record in the file is at most that old. That flight writes
+    ~30 KB/s, so Python's file buffer (st_blksize, 4 KiB here) fills and goes to the OS several times a
+    second by itself: this variant passed with the flush timer removed. quiet: a peer in HOLD sending
+    a few hundred bytes a second, far less than one buffer in the whole run (asserted), so only the
+    timer can have put anything on disk; every frame it sent more than the limit before the kill
+    must be in the file (a timer removed, or one at 5 s, leaves none)."""
+    if traffic == "tracking":
+        lost, starved, path = _sigkill_tracking(tmp_path)
+        print(f"SIGKILL lost the last {lost:.3f} s ({starved:.3f} s waiting for a CPU)")
+        assert lost <= FLUSH_SLACK_S + starved, (lost, starved)
+    else:
+        sent, t_kill, starved, path = _sigkill_quiet(tmp_path)
+        blksize = os.stat(path).st_blksize
+        written = sum(len(f) + 8 for _, f in sent)
+        assert written < 0.5 * blksize, (written, blksize)  # the buffer cannot have filled by itself
+        got = {bytes(r.msg.get_msgbuf()) for r in read_tlog(path) if r.link_number == LINK_AUTOPILOT}
+        limit = FLUSH_SLACK_S + starved
+        print(f"SIGKILL, quiet link: {len(got)} of the peer's {len(sent)} frames in the tlog "
+              f"({written} bytes in all, buffer {blksize}; {starved:.3f} s waiting for a CPU)")
+        check_flushed(sent, got, t_kill, limit)
+        # The check can fail: the file a tlog without its flush timer leaves (nothing) is rejected.
+        with pytest.raises(AssertionError, match="not in the tlog"):
+            check_flushed(sent, set(), t_kill, limit)
+    recs = list(read_tlog(path))
     from pymavlink import mavutil
 
+    conn = mavutil.mavlink_connection(str(path))
+    n = 0
+    try:
+        while conn.recv_match() is not None:
+            n += 1
+    finally:
+        conn.close()
+    assert n >= 0.9 * len(recs)
+
+
+def check_flushed(sent: list[tuple[float, bytes]], got: set[bytes], t_kill: float, limit: float) -> None:
+    """Every frame sent more than `limit` s before the kill (wall clock) is in the tlog."""
+    due = [f for t, f in sent if t < t_kill - limit]
+    assert len(due) >= 5, len(due)
+    missing = [t_kill - t for t, f in sent if t < t_kill - limit and f not in got]
+    assert not missing, f"{len(missing)} of {len(due)} frames sent {max(missing):.2f} s .. " \
+        f"{min(missing):.2f} s before the kill are not in the tlog"
+
+
+def _sigkill_tracking(tmp_path: Path) -> tuple[float, float, Path]:
     scenario = write_scenario(tmp_path / "s.yaml")
     port = free_udp_port()
     cfg = flight_config(port, tmp_path, scenario=scenario)
@@ -313,16 +375,48 @@ def test_sigkill_tlog_reads_back_to_1s_before(tmp_path: Path) -> None:
     (path,) = tmp_path.glob("*.tlog")
     recs = list(read_tlog(path))
     lost = t_kill - recs[-1].time_us / 1e6 if recs else math.inf
-    print(f"SIGKILL lost the last {lost:.3f} s ({starved.seconds:.3f} s waiting for a CPU)")
-    assert lost <= 1.1 + starved.seconds, (lost, starved.seconds)
-    conn = mavutil.mavlink_connection(str(path))
-    n = 0
-    try:
-        while conn.recv_match() is not None:
-            n += 1
-    finally:
-        conn.close()
-    assert n >= 0.9 * len(recs)
+    return lost, starved.seconds, path
+
+
+def _sigkill_quiet(tmp_path: Path) -> tuple[list[tuple[float, bytes]], float, float, Path]:
+    """A FakeAutopilot in HOLD (nothing to guide, so no estimate or decision records), heartbeats at
+    4 Hz, positions at 5 Hz, one range: ~0.4 KB/s. SIGKILL 2.0-3.0 s after the start."""
+    port = free_udp_port()
+    fake = FakeAutopilot(port)
+    fake.custom_mode = mm.px4_custom_mode(4, 3)  # AUTO_LOITER: not the service's to command
+    sent: list[tuple[float, bytes]] = []
+    send = fake.send
+
+    def recording(frame: bytes) -> None:
+        sent.append((time.time(), frame))
+        send(frame)
+
+    fake.send = recording  # type: ignore[method-assign]
+    t_kill = [math.inf]
+    starved: list[RunDelay] = []
+    with ServiceProcess(fake_config(port, tmp_path), tmp_path) as svc:
+
+        async def kill(_ap: FakeAutopilot) -> None:
+            await asyncio.sleep(0.8 + random.random())  # not in phase with the flush timer
+            starved.append(RunDelay(svc.pid))
+            await asyncio.sleep(1.2)
+            starved[0].sample()
+            t_kill[0] = time.time()
+            assert svc.proc is not None
+            svc.proc.kill()
+            svc.proc.wait()
+
+        async def main() -> None:
+            tr = await open_fake(fake)
+            try:
+                await fake.run(3.5, range_hz=0.1, position_hz=5.0, extra=kill)
+            finally:
+                tr.close()
+
+        asyncio.run(main())
+    assert math.isfinite(t_kill[0]), "the kill did not happen"
+    (path,) = tmp_path.glob("*.tlog")
+    return [(t, f) for t, f in sent if t < t_kill[0]], t_kill[0], starved[0].seconds, path
 
 
 def _tmpfs(path: Path, size: str) -> bool:

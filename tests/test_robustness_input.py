@@ -134,6 +134,50 @@ def check_tlog_clean(path: Path, from_stub: int) -> None:
     assert links[LINK_AUTOPILOT] <= from_stub, (links, from_stub)
 
 
+def check_flood_rate(during: list[float], t_start: float, t_end: float, rate_wall: float) -> None:
+    """The vehicle kept getting setpoints at (at least) the configured rate throughout: 90 % of it over
+    the whole flood, at least half of it in every 1 s window (one late wake-up of a busy core costs a
+    setpoint or two, not half a second's worth), and never a gap of 10 periods (a stalled loop)."""
+    flood_s = t_end - t_start
+    assert len(during) >= 0.9 * rate_wall * flood_s, f"{len(during)} setpoints in {flood_s:.1f} s"
+    for w in [t_start + 0.25 * k for k in range(int((flood_s - 1.0) / 0.25) + 1)]:
+        n = sum(w <= t < w + 1.0 for t in during)
+        assert n >= 0.5 * rate_wall, f"{n} setpoints in the 1 s from {w - t_start:.2f} s (rate {rate_wall:g})"
+    gaps = [b - a for a, b in itertools.pairwise(during)]
+    assert max(gaps) < 10.0 / rate_wall, f"setpoints {max(gaps):.3f} s apart"
+
+
+def check_flood_accounting(link: dict[str, Any], blind: int, *, arrived: int, sent_stray: int,
+                           sent_bad: dict[str, int], sent_junk: int, log: str) -> None:
+    """Every datagram that reached the service's port is accounted for: from the peer (decoded or not),
+    stray, before the lock, dropped by the inbox, or dropped by the kernel (the summary is taken later
+    than the relay's count: the stub's traffic since only adds). Per class: strays are counted as
+    strays (and dropped undecoded), malformed frames by reason; the stray never took the link.
+
+    The class-blind losses (the kernel's and the inbox's drops) are not allowed to cover a whole class:
+    the inbox drops the oldest non-priority datagrams, and the classes arrive shuffled together, so
+    each loses about the same fraction p = blind / arrived of its datagrams (a little more, as the
+    priority ones are never dropped); each class's counter must hold all but 3 p of it. (The earlier
+    rule, counter + blind >= sent, was vacuous: the inbox drops thousands, 6,446 in one run, more than
+    any class's 2,500, so a class whose counter stayed at 0 passed.)"""
+    counted = link["datagrams"] + link["stray"] + link["before_lock"]
+    assert counted + blind >= arrived, (counted, blind, arrived, link)
+    # The pacing watches the kernel's queue, which the drain empties into the inbox, so on a busy
+    # machine the inbox's bound drops more (15,049 of 110,815 seen at a load average of 4.7 on 2
+    # cores); the rule below still holds every class to most of its count up to a quarter.
+    assert blind <= 0.25 * arrived, "the pacing failed: the per-class counts below mean little"
+    p = blind / arrived
+
+    def share(n: int) -> float:  # what a class of n must have counted, at least
+        return n * (1.0 - 3.0 * p) - 20
+
+    assert share(sent_stray) <= link["stray"] <= sent_stray, ("stray", link["stray"], sent_stray, blind)
+    for reason, n in sent_bad.items():
+        assert link["bad"].get(reason, 0) >= share(n), (reason, n, blind, link["bad"])
+    assert link["bad"].get("bad_prefix", 0) + blind >= 0.5 * sent_junk  # most random datagrams
+    assert log.count("peer is") == 1 and "silent for" not in log, "the stray sender took the link"
+
+
 @pytest.mark.slow
 @pytest.mark.e2e
 @pytest.mark.timeout(180)
@@ -237,14 +281,11 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
           f"telemetry / {link['priority_dropped']} priority (peak {link['inbox_peak']})")
     assert code == 0 and s["handler_errors"] == 0
     assert sent_junk + sent_stray >= N_RANDOM and sum(sent_bad.values()) >= N_MALFORMED  # issue 9's load
-    # The vehicle kept getting setpoints at (at least) the configured rate throughout: 90 % of it over
-    # the whole flood, at least half of it in every 1 s window (one late wake-up of a busy core costs
-    # a setpoint or two, not half a second's worth), and never a gap of 10 periods (a stalled loop).
-    assert len(during) >= 0.9 * rate_wall * flood_s, (len(during), flood_s)
-    for w in [t_start + 0.25 * k for k in range(int((flood_s - 1.0) / 0.25) + 1)]:
-        n = sum(w <= t < w + 1.0 for t in during)
-        assert n >= 0.5 * rate_wall, f"{n} setpoints in the 1 s from {w - t_start:.2f} s (rate {rate_wall:g})"
-    assert max(gaps) < 10.0 / rate_wall, max(gaps)
+    check_flood_rate(during, t_start, t_end, rate_wall)
+    # The check can fail: the stream at half the rate is rejected (a garbage path that starves the loop,
+    # run once as a mutant, 1 ms per junk datagram, failed with "730 setpoints in 77.1 s").
+    with pytest.raises(AssertionError, match="setpoints"):
+        check_flood_rate(during[::2], t_start, t_end, rate_wall)
     # Nothing malformed reached the tlog (and the check can fail: the same file with one of the
     # injected frames appended as a record is rejected).
     (tlog,) = tmp_path.glob("*.tlog")
@@ -253,19 +294,20 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
     broken.write_bytes(tlog.read_bytes() + (1 << 20).to_bytes(8, "big") + bad["bad_crc"][0])
     with pytest.raises(AssertionError, match="malformed"):
         check_tlog_clean(broken, 10**9)
-    # Every datagram that reached the service's port is accounted for: from the peer (decoded or
-    # not), stray, before the lock, dropped by the inbox, or dropped by the kernel. (The summary is
-    # taken later than the relay's count: the stub's traffic since only adds.)
-    counted = link["datagrams"] + link["stray"] + link["before_lock"]
     arrived = from_stub + relay.injected + sent_stray
-    assert counted + blind >= arrived, (counted, blind, arrived, link)
-    assert blind <= 0.1 * arrived, "the pacing failed: the per-class counts below mean little"
-    # Per class: strays are counted as strays (and dropped undecoded), malformed frames by reason.
-    assert sent_stray - blind <= link["stray"] <= sent_stray, (link["stray"], sent_stray, blind)
-    for reason, n in sent_bad.items():
-        assert link["bad"].get(reason, 0) + blind >= n, (reason, n, blind, link["bad"])
-    assert link["bad"].get("bad_prefix", 0) + blind >= 0.5 * sent_junk  # most random datagrams
-    assert log.count("peer is") == 1 and "silent for" not in log  # the stray never took the link
+    check_flood_accounting(link, blind, arrived=arrived, sent_stray=sent_stray, sent_bad=sent_bad,
+                           sent_junk=sent_junk, log=log)
+    # The check can fail: a codec that counts bad CRCs as decode errors (run once as a mutant: "bad_crc"
+    # 0 < 2,455) is rejected, and so is a log in which the stray sender took the link.
+    miscounted = dict(link["bad"])
+    miscounted["decode_error"] = miscounted.get("decode_error", 0) + miscounted.pop("bad_crc", 0)
+    with pytest.raises(AssertionError, match="bad_crc"):
+        check_flood_accounting({**link, "bad": miscounted}, blind, arrived=arrived, sent_stray=sent_stray,
+                               sent_bad=sent_bad, sent_junk=sent_junk, log=log)
+    taken = log + "autopilot link: peer 1 silent for 0.1 s, now 2\n"
+    with pytest.raises(AssertionError, match="stray"):
+        check_flood_accounting(link, blind, arrived=arrived, sent_stray=sent_stray, sent_bad=sent_bad,
+                               sent_junk=sent_junk, log=taken)
     assert rss1 - rss0 < RSS_MARGIN, (rss0, rss1)
     # Still tracking at the end (the state before SIGTERM), still in OFFBOARD in the stub's truth.
     assert re.search(r"(tracking|initialising) -> stopped", log), log[-3000:]
@@ -274,15 +316,38 @@ def test_flood_of_garbage_while_tracking(tmp_path: Path) -> None:
     assert any(r["mode"] == "OFFBOARD" for r in flying)
 
 
+BAD_RANGES = {"zero distance": 0, "below min_distance": 10, "above max_distance": 60001,
+              "no reading (UINT16_MAX)": 65535}
+
+
+def check_not_measurements(s: dict[str, Any], sigma_r: float) -> None:
+    """Each kind sent 5 times (positions: NaN, inf and -inf 5 times each, 5 jumps) is counted exactly so
+    under its reason: one that got through would make it 4. The real ranges, all with covariance 255,
+    were used with the configured sigma_r: the range sigma the estimator learned from them (1 m noise,
+    told sigma_r = 1 m) is about sigma_r. Had 255 been read as a variance (0.16 m), the learned scale on
+    it would be ~5 and the reported sigma ~5 m (run once as a mutant: 4.86 m)."""
+    assert s["handler_errors"] == 0
+    for reason in BAD_RANGES:
+        assert s["ranges_rejected_by_reason"].get(reason) == 5, (reason, s["ranges_rejected_by_reason"])
+    assert s["messages_rejected"].get("position not finite") == 15, s["messages_rejected"]
+    assert s["messages_rejected"].get("position jump") == 5, s["messages_rejected"]
+    assert s["ranges_accepted"] >= 20  # the real ranges, all with covariance 255, were used
+    sigma = s["estimator"]["range_sigma_m"]
+    assert 0.5 * sigma_r <= sigma <= 2.0 * sigma_r, f"range sigma {sigma:.2f} m learned, sigma_r {sigma_r:g}"
+    assert s["setpoints_nonfinite"] == 0
+
+
 def test_not_measurements_rejected_with_a_reason_by_the_running_service(tmp_path: Path) -> None:
     """DISTANCE_SENSOR 0 / below min / above max / UINT16_MAX and LOCAL_POSITION_NED with NaN, inf or a
     jump, sent by the autopilot peer to a real service process: none reaches the estimator, each is
-    counted under its reason in the service's summary; covariance 255 is "unknown", not a sigma."""
+    counted under its reason in the service's summary; covariance 255 is "unknown", not a sigma (the
+    real ranges carry 1 m of noise, the configured sigma_r, and the estimator learns about that)."""
     port = free_udp_port()
     cfg = fake_config(port, tmp_path)
-    fake = FakeAutopilot(port)
-    bad_ranges = {"zero distance": 0, "below min_distance": 10, "above max_distance": 60001,
-                  "no reading (UINT16_MAX)": 65535}
+    sigma_r = from_mapping(AppConfig, cfg).estimator.sigma_r
+    noise = random.Random(11)
+    fake = FakeAutopilot(port, range_fn=lambda _t, r: round(100.0 * (r + noise.gauss(0.0, sigma_r))))
+    bad_ranges = BAD_RANGES
 
     async def attack(ap: FakeAutopilot) -> None:
         await asyncio.sleep(1.5)
@@ -307,13 +372,18 @@ def test_not_measurements_rejected_with_a_reason_by_the_running_service(tmp_path
         asyncio.run(main())
         assert svc.stop() == 0
     s = svc.summary()
-    assert s["handler_errors"] == 0
-    for reason in bad_ranges:
-        assert s["ranges_rejected_by_reason"].get(reason) == 5, s["ranges_rejected_by_reason"]
-    assert s["messages_rejected"].get("position not finite") == 15
-    assert s["messages_rejected"].get("position jump") == 5
-    assert s["ranges_accepted"] >= 20  # the real ranges, all with covariance 255, were used
-    assert s["setpoints_nonfinite"] == 0
+    print(f"learned range sigma {s['estimator']['range_sigma_m']:.2f} m (sigma_r {sigma_r:g} m)")
+    check_not_measurements(s, sigma_r)
+    # The check can fail: one range that got through, one position inf that got through (run once as
+    # mutants: "below min_distance" None != 5, "position not finite" 5 != 15), and the sigma a reading
+    # of 255 as a variance leaves (run once: 4.86 m) are each rejected.
+    one_through = {**s["ranges_rejected_by_reason"], "zero distance": 4}
+    inf_through = {**s["messages_rejected"], "position not finite": 5}
+    cov_used = {**s["estimator"], "range_sigma_m": 4.86 * sigma_r}
+    for broken in ({"ranges_rejected_by_reason": one_through}, {"messages_rejected": inf_through},
+                   {"estimator": cov_used}):
+        with pytest.raises(AssertionError):
+            check_not_measurements({**s, **broken}, sigma_r)
 
 
 # --- fuzzing the message-handling core -------------------------------------------------------------
@@ -544,8 +614,8 @@ def test_fuzz_reaches_the_handler() -> None:
     assert decoded > 1500
 
 
-def test_streamer_never_sends_non_finite_when_the_service_is_fed_nan() -> None:
-    """A command made of NaN (an estimator gone wrong) is replaced by a finite hold and counted."""
+def _fed_nan() -> None:
+    """The service's streamer given a command made of NaN: it is replaced by a finite hold and counted."""
     async def main() -> None:
         svc = _service_for_fuzz()
         sent: list[Any] = []
@@ -558,10 +628,26 @@ def test_streamer_never_sends_non_finite_when_the_service_is_fed_nan() -> None:
         svc.streamer.set_stream(Stream.GUIDANCE)
         svc.streamer.set_command((math.nan, 1.0), math.inf)
         svc.streamer.stop()
-        assert svc.streamer.nonfinite == 1
+        assert svc.streamer.nonfinite == 1, f"nonfinite {svc.streamer.nonfinite}"
+        assert svc.streamer.send_failed == 0, f"send_failed {svc.streamer.send_failed}"
         assert sent and all(math.isfinite(m.vx) and math.isfinite(m.yaw) for m in sent)
 
     asyncio.run(main())
+
+
+def test_streamer_never_sends_non_finite_when_the_service_is_fed_nan() -> None:
+    """A command made of NaN (an estimator gone wrong) is replaced by a finite hold and counted."""
+    _fed_nan()
+
+
+def test_nan_check_rejects_a_streamer_that_lets_nan_through(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The mutant: the streamer's finiteness check always passing (the NaN command goes to the codec,
+    which refuses it: no hold is sent, nothing is counted as non-finite). The check above fails on it."""
+    from rangeloc_mav.service import streamer
+
+    monkeypatch.setattr(streamer.Setpoint, "finite", property(lambda self: True))
+    with pytest.raises(AssertionError, match="nonfinite 0"):
+        _fed_nan()
 
 
 
@@ -650,6 +736,84 @@ def test_origin_shift_check_rejects_the_old_pose_history(monkeypatch: pytest.Mon
     used, _ = _origin_shift_in_process()
     with pytest.raises(AssertionError, match="paired with north"):
         _check_frames(used)
+
+
+REBOOT_NORTH = 40.0  # where the vehicle is when the autopilot reboots (it flies on, north at 8 m/s)
+
+
+def _reboot_in_process() -> tuple[list[tuple[int, float, float]], Service]:
+    """The service's handler fed a vehicle flying north at 8 m/s (positions 20 Hz, ranges 10 Hz arriving
+    0.15 s late); at boot time 5 s the autopilot reboots: time_boot_ms starts again at 0.05 s while the
+    vehicle flies on from REBOOT_NORTH (same local origin). Returns (boot, range time, the observer north
+    the localiser was given) for every range, and the service."""
+    svc = _service_for_fuzz()
+    used: list[tuple[int, float, float]] = []
+    boot = [0]
+    step = svc.localiser.step
+
+    def spy(m: Any, own: Any) -> Any:
+        used.append((boot[0], m.time_s, own.position[0]))
+        return step(m, own)
+
+    svc.localiser.step = spy  # type: ignore[method-assign]
+    ap, radio = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 158)
+
+    async def main() -> None:
+        for b, start in ((0, 0.0), (1, REBOOT_NORTH)):
+            boot[0] = b
+            for k in range(1, 101):  # 0.05 .. 5 s of this boot's clock
+                t = 0.05 * k
+                svc._on_message(_lpn(ap, t, start + 8.0 * t), None)  # type: ignore[arg-type]
+                tr = t - 0.15  # the range measured 0.15 s ago arrives now
+                if k % 2 == 0 and tr > 0:
+                    north = start + 8.0 * tr
+                    svc._on_message(_range_msg(radio, tr, math.hypot(north - 60.0, 40.0)), None)  # type: ignore[arg-type]
+        svc.streamer.stop()
+
+    asyncio.run(main())
+    return used, svc
+
+
+def _check_reboot_frames(used: list[tuple[int, float, float]]) -> None:
+    """After the reboot each range's observer is where the vehicle was on the new boot's clock, never a
+    position from the old boot's history at the same clock value (40 m behind)."""
+    after = [(t, north) for b, t, north in used if b == 1]
+    assert len(after) >= 20, len(after)
+    for t, north in after:
+        off = abs(north - (REBOOT_NORTH + 8.0 * t))
+        assert off < 3.0, f"range at {t:.2f} s (new boot) paired with north {north:.1f}"
+
+
+def test_reboot_clears_the_pose_history_and_restarts_the_estimator() -> None:
+    """The reboot row's "the pose history restarts on the new clock", shown where the e2e test cannot see
+    it (after a reboot nothing is guided, so no decision record carries the observer): the history is
+    cleared, not only counted, and the tracker re-initialises for the time going back."""
+    used, svc = _reboot_in_process()
+    _check_reboot_frames(used)
+    assert svc.position_resets == {"time went backwards": 1} and svc.poses.resets == 1
+    assert svc.reinit_reasons["time went backwards"] == 1, svc.reinit_reasons
+
+
+def test_reboot_check_rejects_a_pose_history_kept_across_the_reboot(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The mutant: PoseHistory.add keeping its samples when the time goes back (run once in the source as
+    `if reset and s.time_s >= last`: test_autopilot_reboot passed, as the summary's position_resets is
+    counted by the service before the history is touched). A late range is then looked up in a history
+    that holds both boots and gets the old boot's position; the check above fails on it."""
+    from rangeloc_mav.pose_history import PoseHistory
+
+    add = PoseHistory.add
+
+    def keeps_old_boot(self: PoseHistory, s: Any, reset: bool = False) -> None:
+        if self.latest is not None and s.time_s < self.latest.time_s:
+            self._samples.append(s)  # the mutant: no clear, the new clock appended to the old
+            self._times.append(s.time_s)
+            return
+        add(self, s, reset=reset)
+
+    monkeypatch.setattr(PoseHistory, "add", keeps_old_boot)
+    used, _ = _reboot_in_process()
+    with pytest.raises(AssertionError, match="paired with north"):
+        _check_reboot_frames(used)
 
 
 class _ShiftingAutopilot(FakeAutopilot):

@@ -72,11 +72,26 @@ def test_refuses_to_start_with_a_key_file_others_can_read(tmp_path: Path, mode: 
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
     r = subprocess.run([sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg_path)],
                        capture_output=True, text=True, timeout=30, env=env, cwd=tmp_path)
-    assert r.returncode == 2
-    lines = (r.stdout + r.stderr).strip().splitlines()
+    check_refused(r.returncode, r.stdout + r.stderr, key, tmp_path / "tlogs")
+    # The check can fail: a service that started anyway (its ready line, an empty tlog) is rejected.
+    (tmp_path / "tlogs").mkdir(exist_ok=True)
+    (tmp_path / "tlogs" / "x.tlog").write_bytes(b"")
+    with pytest.raises(AssertionError):
+        check_refused(0, f"tlog {tmp_path}/tlogs/x.tlog\nready: udpin:127.0.0.1:1\n", key, tmp_path / "tlogs")
+
+
+def check_refused(returncode: int, output: str, key: Path, tlog_dir: Path) -> None:
+    """Exit 2, exactly one line naming the file and the fix, no tlog opened."""
+    assert returncode == 2, (returncode, output)
+    lines = output.strip().splitlines()
     assert len(lines) == 1, lines
     assert str(key) in lines[0] and "chmod 600" in lines[0]
-    assert not list((tmp_path / "tlogs").glob("*.tlog"))  # refused before anything was opened
+    assert not list(tlog_dir.glob("*.tlog"))  # refused before anything was opened
+
+
+def check_counted_by_reason(bad: dict[str, int], sent: dict[str, int]) -> None:
+    for reason, n in sent.items():
+        assert bad.get(reason, 0) >= n, (reason, bad, sent)
 
 
 @pytest.mark.slow
@@ -120,8 +135,10 @@ def test_signed_link_end_to_end_drops_unsigned_wrong_key_and_replays(tmp_path: P
         assert svc.stop() == 0
     s, log = svc.summary(), svc.log()
     bad = s["links"]["autopilot"]["bad"]
-    for reason, n in sent.items():
-        assert bad.get(reason, 0) >= n, (reason, bad, sent)
+    check_counted_by_reason(bad, sent)
+    # The check can fail: a codec without the replay check (replays accepted, none counted) is rejected.
+    with pytest.raises(AssertionError, match="replayed"):
+        check_counted_by_reason({k: v for k, v in bad.items() if k != "replayed"}, sent)
     assert "pilot took over" not in log and "peer is" in log
     assert s["ranges_accepted"] > 30
     sps = fake.received_of("SET_POSITION_TARGET_LOCAL_NED")
@@ -157,12 +174,25 @@ def test_other_systems_and_components_are_ignored(tmp_path: Path) -> None:
         _fly(fake, 4.5, extra=attack)
         assert svc.stop() == 0
     s, log = svc.summary(), svc.log()
+    ests = [e for r in tlog_records(tmp_path) if r.link_number == LINK_SERVICE
+            and (e := mm.decode_estimate_record(r.msg)) is not None]
+    check_foreign_ignored(s, log, ests, n)
+    # The check can fail: a filter that let the companion components' positions and ranges through as
+    # the autopilot's (measured: "wrong component" 60, "position jump" 60, "other sensor" 60) is rejected.
+    rej = dict(s["messages_rejected"])
+    rej.update({"wrong component": 2 * n, "position jump": 2 * n, "other sensor": 2 * n})
+    with pytest.raises(AssertionError):
+        check_foreign_ignored({**s, "messages_rejected": rej}, log, ests, n)
+
+
+def check_foreign_ignored(s: dict[str, Any], log: str, ests: list[Estimate], n: int) -> None:
+    """Every foreign heartbeat, position and range counted as wrong system / component (two foreign
+    systems and two foreign components, three messages each, n times); no reaction; the estimate from
+    the real ranges only."""
     rej = s["messages_rejected"]
     assert rej.get("wrong system", 0) >= 2 * 3 * n and rej.get("wrong component", 0) >= 2 * 3 * n, rej
     assert "pilot took over" not in log and "failsafe" not in log
     assert s["ranges_rejected"] == 0  # the foreign ranges are not "ours rejected": never considered
-    ests = [e for r in tlog_records(tmp_path) if r.link_number == LINK_SERVICE
-            and (e := mm.decode_estimate_record(r.msg)) is not None]
     assert len(ests) >= 20, len(ests)  # the real ranges were used (else the check below is empty)
     assert all(abs(e.position[0]) < 500 for e in ests)  # 590 m ranges never used
 
@@ -177,7 +207,22 @@ def test_listens_on_loopback_unless_configured(tmp_path: Path) -> None:
     with ServiceProcess(fake_config(port, None), tmp_path) as svc:
         conns = psutil.Process(svc.pid).net_connections(kind="inet")
     bound = {(c.laddr.ip, c.laddr.port) for c in conns if c.type == socket.SOCK_DGRAM}
+    check_loopback_only(bound, port)
+    with pytest.raises(AssertionError):  # the check can fail: a socket bound to 0.0.0.0 (measured so)
+        check_loopback_only({("0.0.0.0", port)}, port)
+
+
+def check_loopback_only(bound: set[tuple[str, int]], port: int) -> None:
     assert bound == {("127.0.0.1", port)}, bound
+
+
+def check_no_commands(commands: list[Any], commands_sent: dict[str, int], log: str) -> None:
+    """Only the service's own SET_MESSAGE_INTERVAL requests went out, nothing counted as sent, and it
+    never engaged."""
+    assert all(m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+               for m in commands), [(m.get_type(), getattr(m, "command", None)) for m in commands]
+    assert not {k: v for k, v in commands_sent.items() if v and k != "standoff_limited"}
+    assert "-> initialising" not in log and "-> tracking" not in log
 
 
 def test_nothing_on_the_link_arms_changes_mode_or_sets_the_target(tmp_path: Path) -> None:
@@ -226,10 +271,10 @@ def test_nothing_on_the_link_arms_changes_mode_or_sets_the_target(tmp_path: Path
         assert svc.stop() == 0
     s, log = svc.summary(), svc.log()
     commands = [m for _, m in fake.received if m.get_type() in ("COMMAND_LONG", "COMMAND_INT", "SET_MODE")]
-    assert all(m.get_type() == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
-               for m in commands), [(m.get_type(), getattr(m, "command", None)) for m in commands]
-    assert not {k: v for k, v in s["commands_sent"].items() if v and k != "standoff_limited"}
-    assert "-> initialising" not in log and "-> tracking" not in log
+    check_no_commands(commands, s["commands_sent"], log)
+    # The check can fail: a service that forwarded the link's arm command to the autopilot is rejected.
+    with pytest.raises(AssertionError):
+        check_no_commands([*commands, mm.arm_command(1, 1)], {**s["commands_sent"], "arm": 1}, log)
     holds = fake.received_of("SET_POSITION_TARGET_LOCAL_NED")
     assert all(abs(m.vx) < 1e-6 and abs(m.vy) < 1e-6 for _, m in holds)  # at most PX4's offered hold
     ests = [mm.decode_estimate_record(r.msg) for r in tlog_records(tmp_path) if r.link_number == LINK_SERVICE]
