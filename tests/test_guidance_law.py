@@ -314,9 +314,6 @@ def test_the_tie_rule_rejects_a_heading_on_a_far_peaks_shoulder() -> None:
     assert not fails(g, j_best, optimal_heading(*g))
 
 
-@pytest.mark.xfail(strict=True, reason="the law's tie-breaking chains ties (guidance/law.py: each "
-                   "candidate is compared with the best so far): it can lose more than its 1e-12 tie "
-                   "tolerance; remove this mark when the law compares with the best J of all candidates")
 def test_chained_ties_keep_the_loss_within_the_tie_tolerance() -> None:
     """Found by the property test, [large], in an invocation whose loaded modules gave hypothesis other
     constants to draw from (pytest tests/test_guidance_law.py tests/test_security.py): a stationary
@@ -324,8 +321,8 @@ def test_chained_ties_keep_the_loss_within_the_tie_tolerance() -> None:
     J = 7.7e-13 and 1.14e-12, prev 8.8e-15. Each neighbouring pair lies within the law's 1e-12 tie
     tolerance, the best and prev do not; the law compares each candidate with the best so far, so the
     lower end ties with the upper one, prev then ties with the lower end and wins (nearest prev), and
-    the law loses 1.13e-12 of J, more than its tie tolerance (README: "absolute 1e-12, the law's tie
-    tolerance, below J = 1e-3")."""
+    the law lost 1.13e-12 of J, more than its tie tolerance (README: "absolute 1e-12, the law's tie
+    tolerance, below J = 1e-3"). The law now ties against the best J of all candidates."""
     g = ((102.87266719536797, 0.0), (0.0, 0.0), -3.140625, 1.0, 0.01, 1.0)
     _check_against_oracle(g)
 

@@ -170,9 +170,7 @@ def decide_heading(
         cands.append((prev + half_arc, "arc_end"))
     cands.append((prev, "previous"))
 
-    best_h, best_family = prev, "previous"
-    best_j = -1.0
-    best_off = math.inf
+    scored = []
     for h, family in cands:
         nx = bx + s * math.cos(h)  # Eq. 13
         ny = by + s * math.sin(h)
@@ -182,9 +180,12 @@ def decide_heading(
         else:
             c = x * ny - nx * y  # Eq. 15
             j = c * c / d
-        off = abs(wrap_angle(h - prev))
-        if j > best_j + _TIE_TOL or (j >= best_j - _TIE_TOL and off < best_off):
-            best_h, best_j, best_off, best_family = h, j, off, family
+        scored.append((j, abs(wrap_angle(h - prev)), h, family))
+    # ties against the best J of all, not the best so far: pairwise ties would chain (a, b within
+    # the tolerance, b, c within it, a and c not) and lose more than the tolerance
+    top = max(sc[0] for sc in scored)
+    best_j, _, best_h, best_family = min((sc for sc in scored if sc[0] >= top - _TIE_TOL),
+                                         key=lambda sc: sc[1])
 
     turn_limited = limited and unconstrained_j > best_j + 1e-9
     return HeadingDecision(wrap_angle(best_h), best_j, best_family, turn_limited)
