@@ -327,6 +327,33 @@ def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | Non
         assert err < limit
 
 
+@pytest.mark.parametrize("cold_start", [True, False])
+def test_batch_start_leaves_a_wrong_mode_for_the_prior_means(cold_start: bool,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """paper.yaml, band, seed 100, run 998 (a 1.1-sigma prior draw, 11.5 m off): at 2.0 s two modes of
+    the start's posterior fit equally (costs 26.1 / 26.3) and Gauss-Newton, warm-started from its last
+    solution, follows the wrong one (42 m off at 2.4 s, cost 38.1 against 28.8 for the mode Gauss-Newton
+    finds from the prior mean); the monitor restarted the filter from a ring at 4.6 s and the ring
+    bank was still 5-10 m off after 10 s. Solving from the prior mean as well and keeping the lower
+    cost (StartBatch.COLD_START_MARGIN) leaves the wrong mode at 2.4 s: no restart, 0.4 m at 3 s, below
+    2 m from 5 s."""
+    from rangeloc_sim.scenario import load_scenario
+
+    from rangeloc_mav.estimation.batch import StartBatch
+    from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
+    from rangeloc_mav.resources import config_file
+
+    if not cold_start:
+        monkeypatch.setattr(StartBatch, "COLD_START_MARGIN", math.inf)  # the warm start only (before)
+    sc = load_scenario(config_file("scenarios", "paper.yaml"))
+    rec = run_closed_loop(sc, "band", run_seed(100, 998))
+    late = float(np.nanmax(rec.error_m[rec.time_s >= 5.0]))
+    if cold_start:
+        assert rec.reinitialisations == 0 and late < 2.0, (rec.reinitialisations, late)
+    else:
+        assert rec.reinitialisations >= 1 and late > 20.0  # the baseline really is worse
+
+
 def test_nan_in_filter_reinitialises() -> None:
     tr = _started_tracker()
     tr.filter.kf.P = np.full((4, 4), np.nan)
