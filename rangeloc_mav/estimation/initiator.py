@@ -164,7 +164,8 @@ class RingBank:
     RangeEKF (estimation/ekf.py, first order: (1)-(12), iterated (13)-(16) when `iterations` > 1),
     applied row by row; tests/test_estimator.py runs a bank of RangeEKF objects on the same ranges
     and checks states, covariances and weights agree to 1e-9. One pass over 24 hypotheses costs
-    about what one RangeEKF step costs (numpy's per-call overhead, not the arithmetic, dominates).
+    about what one RangeEKF step costs (numpy's per-call overhead, not the arithmetic, dominates);
+    the velocity split's 120 cost ~25% more per range.
     """
 
     def __init__(
