@@ -21,7 +21,7 @@ inconsistent and was pruned. So each angle carries the Gaussian sum of velocity_
          w_ij = w_j / ring_hypotheses
 
 (24 angles x 5 velocities for the default 10 m/s; a `ring_velocity_sigma` at or below
-VELOCITY_SPLIT_SIGMA is not split, and that bank is the one from before the split to the last bit).
+VELOCITY_SPLIT_SIGMA is not split: its hypotheses are those from before the split, to the last bit).
 
 The mirror ambiguity: while the observer flies a straight line, a target and its mirror image
 across that line (with mirrored velocity, still a constant-velocity target) give identical
