@@ -173,16 +173,14 @@ class RangeClearance:
         vt = target_velocity if trusted and all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
         v = (velocity[0] - vt[0], velocity[1] - vt[1])
         limited = None
+        d = math.sqrt(max(measured * measured - height * height, 0.0))  # horizontal, measured
         if trusted:  # (a) no inward speed along the estimate's direction beyond the allowed
-            v, by_estimate = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height)
-            v, by_range = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height,
-                                         distance=measured)
-            limited = "estimate" if by_estimate else "measured range" if by_range else None
+            v, bound = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height,
+                                      distance=measured)
+            d = min(d, dh)
+            limited = ("estimate" if d == dh else "measured range") if bound else None
         # (b) the direction is only known to within theta (not at all if not trusted): bound the
         #     closing speed over every direction within theta and scale the velocity down to it
-        d = math.sqrt(max(measured * measured - height * height, 0.0))
-        if trusted:
-            d = min(d, dh)
         allowed = max(0.0, d - standoff_h) / self.horizon_s  # horizontal closing speed, m/s
         speed = math.hypot(*v)
         if speed > allowed:
