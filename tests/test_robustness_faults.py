@@ -168,8 +168,12 @@ def test_autopilot_reboot(tmp_path: Path) -> None:
     assert s["handler_errors"] == 0 and s["links"]["autopilot"]["callback_errors"] == 0
     assert "silent for" in log, "the service never heard the rebooted autopilot"
     ests = _estimates(tlog_records(tmp_path))
-    before = [e for t, e in ests if t / 1e6 < t_kill]
-    after = [e for t, e in ests if t / 1e6 > t_kill]
+    # Split at the clock's discontinuity, not at the wall-clock kill time: ranges of the old autopilot
+    # still queued when it was killed are processed (and logged) a few ms after t_kill.
+    i_new = next((i for i in range(1, len(ests)) if ests[i][1].time_s < ests[i - 1][1].time_s), len(ests))
+    before = [e for _, e in ests[:i_new]]
+    after = [e for _, e in ests[i_new:]]
+    assert all(t / 1e6 > t_kill for t, _ in ests[i_new:]), "an estimate on a new clock before the reboot"
     radius = cfg["estimator"].get("converged_radius", 3.0)
     check_reboot(s, before, after, radius)
     # The check can fail: the summary of a tracker that only re-stamped its state on the new clock (run
