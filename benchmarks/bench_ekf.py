@@ -95,7 +95,7 @@ def bench_ring_bank(repeats: int = REPEATS) -> tuple[float, float, float, int]:
     pre = [(40.0, -10.0 * (straight - k) * DT_S, 0.0) for k in range(straight)]
     observers = pre + [(float(a), float(b), 0.0) for a, b in obs]
     noise = np.random.default_rng(2).normal(0.0, SIGMA, len(observers))
-    ms = [RangeMeasurement(k * DT_S, float(np.hypot(*o)) + float(e))
+    ms = [RangeMeasurement(k * DT_S, float(np.hypot(o[0], o[1])) + float(e))  # target at the origin
           for k, (o, e) in enumerate(zip(observers, noise, strict=True))]
     cfg = EstimatorConfig(q=Q)
     means, p99s, sizes, calls = [], [], [], 0

@@ -190,10 +190,10 @@ class InitConfig:
     position_sigma: float = 10.0  # m, 1-sigma per axis
     velocity: tuple[float, float] = (0.0, 0.0)  # m/s
     velocity_sigma: float = 2.0  # m/s, 1-sigma per axis
-    ring_hypotheses: int = 24  # EKFs spread around the first range ring
+    ring_hypotheses: int = 24  # angles around the first range ring (each x the velocity split)
     ring_prune_weight: float = 1e-4  # hypotheses below this normalised weight are dropped
     ring_collapse_weight: float = 0.99  # one hypothesis above this weight becomes the filter
-    ring_velocity_sigma: float = 10.0  # m/s, 1-sigma per axis of each ring hypothesis (velocity unknown)
+    ring_velocity_sigma: float = 10.0  # m/s, 1-sigma per axis of the unknown velocity at a ring start (split)
     ring_spacing_sigma: float = 0.5  # tangential 1-sigma of a hypothesis, as a fraction of the arc spacing
     ring_min_path_deviation: float = 3.0  # m, RMS off-line distance of the observer path before collapse
     ring_min_turn: float = 1.0  # rad, spread of the observer's course before collapse

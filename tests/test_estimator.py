@@ -16,7 +16,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
-from rangeloc_mav.estimation.initiator import RingBank
+from rangeloc_mav.estimation.initiator import VELOCITY_SPLIT_SIGMA, RingBank, velocity_split
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
 from rangeloc_mav.evaluation.nees import (
@@ -327,6 +327,33 @@ def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | Non
         assert err < limit
 
 
+@pytest.mark.parametrize("cold_start", [True, False])
+def test_batch_start_leaves_a_wrong_mode_for_the_prior_means(cold_start: bool,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """paper.yaml, band, seed 100, run 998 (a 1.1-sigma prior draw, 11.5 m off): at 2.0 s two modes of
+    the start's posterior fit equally (costs 26.1 / 26.3) and Gauss-Newton, warm-started from its last
+    solution, follows the wrong one (42 m off at 2.4 s, cost 38.1 against 28.8 for the mode Gauss-Newton
+    finds from the prior mean); the monitor restarted the filter from a ring at 4.6 s and the ring
+    bank was still 5-10 m off after 10 s. Solving from the prior mean as well and keeping the lower
+    cost (StartBatch.COLD_START_MARGIN) leaves the wrong mode at 2.4 s: no restart, 0.4 m at 3 s, below
+    2 m from 5 s."""
+    from rangeloc_sim.scenario import load_scenario
+
+    from rangeloc_mav.estimation.batch import StartBatch
+    from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
+    from rangeloc_mav.resources import config_file
+
+    if not cold_start:
+        monkeypatch.setattr(StartBatch, "COLD_START_MARGIN", math.inf)  # the warm start only (before)
+    sc = load_scenario(config_file("scenarios", "paper.yaml"))
+    rec = run_closed_loop(sc, "band", run_seed(100, 998))
+    late = float(np.nanmax(rec.error_m[rec.time_s >= 5.0]))
+    if cold_start:
+        assert rec.reinitialisations == 0 and late < 2.0, (rec.reinitialisations, late)
+    else:
+        assert rec.reinitialisations >= 1 and late > 20.0  # the baseline really is worse
+
+
 def test_nan_in_filter_reinitialises() -> None:
     tr = _started_tracker()
     tr.filter.kf.P = np.full((4, 4), np.nan)
@@ -382,15 +409,18 @@ def test_nees_consistency_moving() -> None:
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 16, not yet met: told 0.5 m (truth 1 m) 73% of steps inside, mean NEES 4.51 (one of the 100 "
-    "runs is restarted by the consistency monitor at 12 s and reaches NEES 550; without it 3.9-4.3 "
-    "from 8 s); told 2 m 88% inside, mean 3.70 (the learned sigma comes down to 1.05-1.2 m only slowly, "
-    "estimation/noise.py PRIOR_WEIGHT_DOWN). Told the truth: 98%, 4.01"))
-@pytest.mark.parametrize("told", [0.5, 2.0])
+@pytest.mark.parametrize("told", [
+    0.5,
+    pytest.param(2.0, marks=pytest.mark.xfail(strict=True, reason=(
+        "issue 16, not yet met: told 2 m (truth 1 m) 88% of steps inside, mean 3.70 when this was "
+        "written; 43%, mean 3.46 at b235913 and since (underconfident: the learned sigma comes down "
+        "to the truth only slowly, estimation/noise.py PRIOR_WEIGHT_DOWN). Told the truth: 98%, 4.01"))),
+])
 def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise
-    (estimation/noise.py) and should stay consistent."""
+    (estimation/noise.py) and should stay consistent. Told 0.5 m: 96% of steps inside, mean 4.08
+    (73% and 4.51 before the ring bank's velocity split: run 98 is restarted by the consistency
+    monitor at 12 s, and its ring bank then reached NEES 550)."""
     def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
         return TrackerFilter(x0, q, sigma_r=told)
 
@@ -518,6 +548,30 @@ def test_ring_init_converges_target_anywhere_50_200m() -> None:
     assert sum(ok) >= 90, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 30 s"
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [3, 0])
+def test_ring_start_error_at_the_instant(seed: int) -> None:
+    """Issue 16 on config/scenarios/ring-start.yaml (no prior, slant ranges from 15 m, analytic),
+    200 runs, the error at the instant: below 2 m at 15 s in >= 98% of runs and at 30 s in >= 99%,
+    and no run above 10 m at any step after 20 s. Measured 100 / 99.5% / 0 (seed 3) and 99.5 / 100% /
+    0 (seed 0); before the velocity split and the converged collapse 97.0 / 97.5% / 1 (30 m) and
+    97.5 / 98.0% / 1 (38 m). benchmarks/ring_tail.py prints these figures."""
+    from rangeloc_sim.scenario import load_scenario
+
+    from rangeloc_mav.evaluation.closed_loop import run_monte_carlo
+    from rangeloc_mav.resources import config_file
+
+    sc = load_scenario(config_file("scenarios", "ring-start.yaml"))
+    r = run_monte_carlo(sc, strategy="analytic", runs=200, seed=seed)
+    e15, e30 = r.error_m[:, r.index(15.0)], r.error_m[:, r.index(30.0)]
+    late = np.nanmax(r.error_m[:, r.time_s > 20.0 + 1e-9], axis=1)
+    print(f"seed {seed}: < 2 m at 15 s {np.mean(e15 < 2):.1%}, at 30 s {np.mean(e30 < 2):.1%}, "
+          f"runs > 10 m after 20 s {int(np.sum(late > 10))} (worst {np.nanmax(late):.1f} m)")
+    assert np.mean(e15 < 2.0) >= 0.98
+    assert np.mean(e30 < 2.0) >= 0.99
+    assert not (late > 10.0).any()
+
+
 def test_straight_path_keeps_the_mirror_alive() -> None:
     """Observer flying a straight line: the target and its mirror give the same ranges, so the bank
     must not collapse, and the estimate must be a point on the ring (a hypothesis), not the mean of
@@ -538,6 +592,43 @@ def test_straight_path_keeps_the_mirror_alive() -> None:
     assert not e.converged  # the mixture covariance carries the other modes
 
 
+@pytest.mark.parametrize("sigma_v", [1.0, VELOCITY_SPLIT_SIGMA, 5.0, 10.0, 20.0])
+def test_velocity_split_is_a_gaussian_sum_of_the_prior(sigma_v: float) -> None:
+    """(S1)-(S2): symmetric means spaced 2 s, weights summing to 1, the sum's variance within 25% of
+    the prior's (the tails beyond 2 sigma are cut); a prior no wider than VELOCITY_SPLIT_SIGMA is one
+    component, unchanged."""
+    c, s, logw = velocity_split(sigma_v)
+    w = np.exp(logw)
+    assert w.sum() == pytest.approx(1.0) and np.allclose(c, -c[::-1]) and np.allclose(w, w[::-1])
+    if sigma_v <= VELOCITY_SPLIT_SIGMA:
+        assert (c.tolist(), s, w.tolist()) == ([0.0], sigma_v, [1.0])
+        return
+    assert s == VELOCITY_SPLIT_SIGMA and np.allclose(np.diff(c), 2.0 * s)
+    assert 0.75 * sigma_v**2 <= s * s + float(w @ c**2) <= sigma_v**2
+
+
+def test_ring_bank_collapses_only_once_it_is_converged() -> None:
+    """Weight near the best hypothesis counts every hypothesis within 3 sigma of it: two hypotheses
+    10 m apart with 5 m of sigma each are one cluster to that rule, but not a converged estimate
+    (ring-start seed 0 run 188 collapsed onto the wrong one and stayed 3-4 m off; RingBank.collapsed)."""
+    cfg = EstimatorConfig()
+    bank = RingBank(cfg, 50.0, 1.0, 0.0, (0.0, 0.0, 0.0))
+    for k in range(1, 60):  # a path that turned: the mirror rules are met
+        a = 0.05 * k
+        bank.path.add((20.0 * math.sin(a), 20.0 * (1.0 - math.cos(a))))
+    assert bank.path_deviation() >= cfg.init.ring_min_path_deviation
+    assert bank.path.turn() >= cfg.init.ring_min_turn
+    p = np.diag([25.0, 25.0, 1.0, 1.0])
+    bank.x = np.array([[50.0, 0.0, 1.0, 0.0], [50.0, 10.0, 1.0, 0.0]])
+    bank.P = np.array([p, p])
+    bank.logw = np.log([0.6, 0.4])
+    assert bank.collapsed() is None  # one cluster by weight, 5.9 m of mixture sigma
+    bank.P = np.array([p / 25.0, p / 25.0])
+    bank.x[1, :2] = (50.0, 1.0)
+    single = bank.collapsed()
+    assert single is not None and single.x[1] == 0.0  # converged: the best hypothesis goes on
+
+
 class _ReferenceBank:
     """The ring bank as a list of RangeEKF objects, one predict / innovation / update per
     hypothesis (the code RingBank had before it was vectorised): the reference it must match."""
@@ -546,17 +637,25 @@ class _ReferenceBank:
                  obs: tuple[float, float]) -> None:
         n = cfg.init.ring_hypotheses
         sigma_t = cfg.init.ring_spacing_sigma * 2.0 * math.pi * z / n
+        sigma_v = cfg.init.ring_velocity_sigma
+        vt, sigma_vt, logw_v = velocity_split(sigma_v)  # the tangential velocity's Gaussian sum (S1)-(S2)
         self.filters = []
+        logw = []
         for i in range(n):
             th = 2.0 * math.pi * i / n
             u = np.array([math.cos(th), math.sin(th)])
             tn = np.array([-u[1], u[0]])
-            p0 = np.zeros((4, 4))
-            p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(tn, tn)
-            p0[2, 2] = p0[3, 3] = cfg.init.ring_velocity_sigma**2
-            x0 = np.array([obs[0] + z * u[0], obs[1] + z * u[1], 0.0, 0.0])
-            self.filters.append(RangeEKF(x0, p0, t, cfg.q, False, cfg.iterations))
-        self.logw = np.full(n, -math.log(n))
+            for c, lw in zip(vt, logw_v, strict=True):  # (S3), one velocity component after another
+                p0 = np.zeros((4, 4))
+                p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(tn, tn)
+                if len(vt) == 1:
+                    p0[2, 2] = p0[3, 3] = sigma_v**2
+                else:
+                    p0[2:, 2:] = sigma_v**2 * np.outer(u, u) + sigma_vt**2 * np.outer(tn, tn)
+                x0 = np.array([obs[0] + z * u[0], obs[1] + z * u[1], c * tn[0], c * tn[1]])
+                self.filters.append(RangeEKF(x0, p0, t, cfg.q, False, cfg.iterations))
+                logw.append(lw - math.log(n))
+        self.logw = np.array(logw)
         self.prune = math.log(cfg.init.ring_prune_weight)
 
     def process(self, z: float, sigma: float, obs: tuple[float, float, float], t: float,
@@ -589,13 +688,15 @@ class _ReferenceBank:
         return xb, 0.5 * (p + p.T)
 
 
-@pytest.mark.parametrize("iterations", [1, 3])
-def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) -> None:
+@pytest.mark.parametrize(("iterations", "velocity_sigma"), [(1, 10.0), (3, 10.0), (1, 3.0)])
+def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int, velocity_sigma: float) -> None:
     """RingBank runs all hypotheses as (N, 4) / (N, 4, 4) arrays; on the same ranges (a straight leg,
     then a turn; an outlier every 25th range that every hypothesis gates out; uneven dt) it must give
     the states, covariances, weights, pruning, NIS and estimate of one RangeEKF per hypothesis; once
-    the observer sits exactly on a hypothesis (h = 0: no update, weight -> 0)."""
-    cfg = EstimatorConfig(q=0.05, iterations=iterations)
+    the observer sits exactly on a hypothesis (h = 0: no update, weight -> 0). The default 10 m/s
+    velocity sigma is split along the tangent (5 components per angle); 3 m/s is not split."""
+    cfg = EstimatorConfig(q=0.05, iterations=iterations,
+                          init=InitConfig(ring_velocity_sigma=velocity_sigma))
     gate = chi2_1_quantile(cfg.gate_probability)
     rng = np.random.default_rng(5)
     tgt, vt = np.array([30.0, 45.0]), np.array([1.5, -0.8])
@@ -603,14 +704,18 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) ->
     z0 = math.hypot(*(obs - tgt))
     new = RingBank(cfg, z0, 1.0, 0.0, (0.0, 0.0, 0.0))
     ref = _ReferenceBank(cfg, z0, 1.0, 0.0, (0.0, 0.0, 0.0))
+    n0 = cfg.init.ring_hypotheses * (5 if velocity_sigma > VELOCITY_SPLIT_SIGMA else 1)
+    assert len(new) == len(ref.filters) == n0
+    np.testing.assert_array_equal(new.logw, ref.logw)
     t, heading, sizes, rejected = 0.0, 0.0, set(), 0
     for k in range(1, 150):
         dt = 0.1 if k % 7 else 0.25
         t += dt
         heading += (0.0 if k < 40 else 0.6) * dt
         obs = obs + 10.0 * dt * np.array([math.cos(heading), math.sin(heading)])
-        if k == 1:  # the observer exactly on hypothesis 0 (velocity 0): h = 0, its update is skipped
-            obs = new.x[0, :2].copy()
+        if k == 1:  # the observer exactly on a hypothesis of velocity 0: h = 0, its update is skipped
+            still = int(np.flatnonzero((new.x[:, 2:] == 0.0).all(axis=1))[0])
+            obs = new.x[still, :2].copy()
         tgt = tgt + vt * dt
         z = math.hypot(*(obs - tgt)) + rng.normal(0.0, 1.0) + (80.0 if k % 25 == 0 else 0.0)
         o = (float(obs[0]), float(obs[1]), 0.0)
@@ -638,7 +743,7 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int) ->
         np.testing.assert_array_equal(best.P, new.P[best_i])
         assert best.time_s == t and not best.second_order
     assert rejected >= 4  # the outliers were gated
-    assert len(sizes) > 3 and min(sizes) < 24  # pruning happened, in steps: the masks were exercised
+    assert len(sizes) > 3 and min(sizes) < n0  # pruning happened, in steps: the masks were exercised
 
 
 def test_tracker_update_is_frozen() -> None:

@@ -18,10 +18,19 @@ of the iterated EKF):
     (B5) b = P0^-1 (x0 - x) + sum_k J_k^T (z_k - h_k(x)) / sigma_k^2
     (B6) x <- x + A^-1 b                                 (halved while the cost grows)
     (B7) P(t0) = A^-1;  at t: x(t) = F x,  P(t) = F A^-1 F^T + Q(q, t - t0)
+    (B8) each solve runs (B4)-(B6) from the last solution and from the prior mean x0, and keeps the
+         second only when its cost is lower by more than 2 ln 99 (COLD_START_MARGIN)
 
 Within the window the model has no process noise (B1); (B7) adds the process noise of the
 window's length, so the hand-over to the EKF (q > 0) is not overconfident. The window is short
-(seconds), so its cost is bounded: at most window x rate ranges, vectorised.
+(seconds), so its cost is bounded: at most window x rate ranges, vectorised, twice (B8).
+
+Why (B8): the range-only posterior of a start has more than one local mode, and a Gauss-Newton
+warm-started from its last solution stays in whichever it is in. paper.yaml, band, seed 100, run 998
+(a prior 11.5 m off, 1.1 sigma): at 2.0 s two modes fit equally (costs 26.1 / 26.3), the warm start
+took the wrong one and followed it (42 m off at 2.4 s, cost 38.1 against 28.8 for the mode found from
+the prior mean; 60 m at 3.5 s), the consistency monitor restarted from a ring at 4.6 s, and the ring
+bank was still 5-10 m off after 10 s. With (B8) the filter leaves the wrong mode at 2.4 s.
 """
 
 from __future__ import annotations
@@ -40,6 +49,11 @@ class StartBatch:
     __slots__ = ("_data", "_info0", "_n", "p0", "t0", "x0", "xmap")
 
     MAX_ITERATIONS = 5
+    # The solve from the prior mean replaces the warm-started one only when its cost (B3) is lower by
+    # more than this: a likelihood ratio of 99:1, as decisive as the ring bank's collapse weight. With a
+    # margin of 1 it also switched in 7 of paper.yaml's 100 orbit runs (close passes, min range 0.9 m;
+    # RMSE at 5 s 1.218 -> 1.264 m); with this one in 1 of them, not at a checkpoint.
+    COLD_START_MARGIN = 2.0 * math.log(99.0)
 
     def __init__(self, x0: np.ndarray, p0: np.ndarray, t0: float) -> None:
         self.x0 = np.asarray(x0, dtype=float).copy()
@@ -79,12 +93,37 @@ class StartBatch:
 
         Every range is weighted with the range noise learned by now (`noise_scale`, estimation/noise.py),
         not the one it was added with: a start's early ranges are re-weighted once the noise is known.
+
+        (B8): Gauss-Newton from the last solution and, when that is not the prior mean, from the prior
+        mean too; the second replaces the first only when its cost is lower by COLD_START_MARGIN.
         """
         data = self._data[: self._n]
         dt, o, z, w, height = data[:, 0], data[:, 1:3], data[:, 3], data[:, 4], data[:, 5]
         if noise_scale != 1.0 or (data[:, 6] != 1.0).any():
             w = w * (data[:, 6] / noise_scale) ** 2
-        x = self.xmap.copy()
+        args = (dt, o, z, w, height)
+        best = self._gauss_newton(self.xmap, *args)
+        if not np.array_equal(self.xmap, self.x0):
+            cold = self._gauss_newton(self.x0, *args)
+            if cold is not None and (best is None or cold[1] < best[1] - self.COLD_START_MARGIN):
+                best = cold
+        if best is None:
+            return None
+        x, cost, d, h = best
+        jac = _jacobian(d, h, dt)
+        a = self._info0 + (jac.T * w) @ jac  # (B4) at the solution
+        p = np.linalg.inv(a)  # (B7) P(t0)
+        if not (np.isfinite(x).all() and np.isfinite(p).all()) or not math.isfinite(cost):
+            return None
+        self.xmap = x
+        return predict_state(x, 0.5 * (p + p.T), q, max(0.0, time_s - self.t0))  # (B7)
+
+    def _gauss_newton(
+        self, x: np.ndarray, dt: np.ndarray, o: np.ndarray, z: np.ndarray, w: np.ndarray,
+        height: np.ndarray,
+    ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray] | None:
+        """(B4)-(B6) from x: (x, cost, p_k - o_k, h_k) at the solution, or None on top of an observer."""
+        x = x.copy()
         cost, d, h, res = self._residuals(x, dt, o, z, w, height)
         for _ in range(self.MAX_ITERATIONS):
             if (h < 1e-9).any():
@@ -107,13 +146,7 @@ class StartBatch:
                 break
         if (h < 1e-9).any():
             return None
-        jac = _jacobian(d, h, dt)
-        a = self._info0 + (jac.T * w) @ jac  # (B4) at the solution
-        p = np.linalg.inv(a)  # (B7) P(t0)
-        if not (np.isfinite(x).all() and np.isfinite(p).all()) or not math.isfinite(cost):
-            return None
-        self.xmap = x
-        return predict_state(x, 0.5 * (p + p.T), q, max(0.0, time_s - self.t0))  # (B7)
+        return x, cost, d, h
 
 
 def _jacobian(d: np.ndarray, h: np.ndarray, dt: np.ndarray) -> np.ndarray:

@@ -7,21 +7,34 @@ bank (cf. MATLAB's initapekf, which does the same along the range for bearings-o
 `ring_hypotheses` EKFs evenly around the circle, each with a radial 1-sigma of the range noise
 (of the horizontal radius a slant range implies, range_model.ring_radius (R5), from a height
 above the target) and a tangential 1-sigma of `ring_spacing_sigma` x the arc spacing, so that
-together they cover
-the ring; velocity is unknown (0 +- ring_velocity_sigma). Each range updates every hypothesis and
-multiplies its weight by the measurement likelihood (log weights, normalised every step).
-Hypotheses below `ring_prune_weight` are dropped.
+together they cover the ring; velocity is unknown (0 +- ring_velocity_sigma per axis). Each range
+updates every hypothesis and multiplies its weight by the measurement likelihood (log weights,
+normalised every step). Hypotheses below `ring_prune_weight` are dropped.
+
+The velocity is split too (velocity_split, (S1)-(S3)). Along the line of sight it is the range
+rate, which the ranges measure almost linearly within a second; across it (the tangent t) it is seen
+only as the line of sight turns, and a first-order EKF with 10 m/s of tangential sigma linearises
+each range at a position that drifts 10 m per second: the hypothesis nearest the truth became
+inconsistent and was pruned. So each angle carries the Gaussian sum of velocity_split along t:
+
+    (S3) x_ij = [p_i, c_j t_i],  P_ij(velocity) = sigma_v^2 u_i u_i^T + s^2 t_i t_i^T,
+         w_ij = w_j / ring_hypotheses
+
+(24 angles x 5 velocities for the default 10 m/s; a `ring_velocity_sigma` at or below
+VELOCITY_SPLIT_SIGMA is not split: its hypotheses are those from before the split, to the last bit).
 
 The mirror ambiguity: while the observer flies a straight line, a target and its mirror image
 across that line (with mirrored velocity, still a constant-velocity target) give identical
 ranges, so the weights cannot tell them apart and any lead one has is noise. The bank therefore
-collapses to a single EKF only when BOTH the weight near the best hypothesis reaches
-`ring_collapse_weight` AND the observer path has left its best-fit straight line by an RMS of at
-least `ring_min_path_deviation` metres. Until then the estimate handed out is the best
-hypothesis (never the weighted mean: the mean of a mirror pair sits on the observer's line, where
-the target is not), with the covariance of the whole mixture about that point, so the reported
-uncertainty includes the other modes. Flying the guidance law on the best hypothesis turns the
-observer, and the turn is what drains the weight of the mirror.
+collapses to a single EKF only when the weight near the best hypothesis reaches
+`ring_collapse_weight`, the observer path has left its best-fit straight line by an RMS of at
+least `ring_min_path_deviation` metres (and turned by `ring_min_turn`), and the bank's estimate
+below is itself converged (position sigma under `converged_radius`; RingBank.collapsed says why).
+Until then the estimate handed out is the best hypothesis (never the weighted mean: the mean of a
+mirror pair sits on the observer's line, where the target is not), with the covariance of the
+whole mixture about that point, so the reported uncertainty includes the other modes. Flying the
+guidance law on the best hypothesis turns the observer, and the turn is what drains the weight of
+the mirror.
 """
 
 from __future__ import annotations
@@ -46,6 +59,44 @@ def prior_filter(
     x0 = np.array([init.position[0], init.position[1], init.velocity[0], init.velocity[1]], dtype=float)
     p0 = np.diag([init.position_sigma**2] * 2 + [init.velocity_sigma**2] * 2)
     return RangeEKF(x0, p0, time_s, q, second_order, iterations)
+
+
+# Each hypothesis' tangential velocity prior is split into Gaussians of at most this 1-sigma (m/s).
+# A hypothesis is a first-order EKF, and with 10 m/s of velocity sigma its tangential position sigma
+# grows 10 m per second while the line of sight turns: on ring-start.yaml the hypothesis nearest the
+# truth went from NEES 4 to 3800 between 2 and 4 s (velocity 20 m/s off with a sigma of 1.2), was
+# pruned, and a mirror won (run 0 of seed 0: 35 m off at 30 s, the 2.43 slant / twin ratio). Measured
+# with the converged collapse (ring-start, 200 runs, seeds 3 / 0, < 2 m at 15 / 30 s): no split 98.5 /
+# 98.0% and 98.5 / 99.0% with the 30 and 38 m runs left; 2.5, 3.5, 5 and 7 m/s (7, 5, 3, 3 components)
+# 99.0-100% on both; a ring start on fast-target.yaml (12 m/s) and slow-observer.yaml (band), 100 runs:
+# 3.5 m/s best at 30 s (85 / 96% against 79 / 95% with 7). An isotropic split (7 velocities x 24
+# angles) did as well as 3.5 m/s along the tangent, with 40% more hypotheses.
+VELOCITY_SPLIT_SIGMA = 3.5
+
+
+def velocity_split(
+    sigma_v: float, sigma_c: float = VELOCITY_SPLIT_SIGMA
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """A Gaussian sum for N(0, sigma_v^2) on one axis (Alspach & Sorenson 1972): (means, 1-sigma, log
+    weights normalised to sum 1 in weight).
+
+        (S1) N(v; 0, sigma_v^2) = integral N(c; 0, sigma_v^2 - s^2) N(v; c, s^2) dc
+             with s = min(sigma_v, sigma_c)
+        (S2) discretised at c_j = 2 s j, |c_j| <= 2 sqrt(sigma_v^2 - s^2), weights N(c_j; 0, sigma_v^2 - s^2)
+
+    The components are spaced 2 s, as the ring's hypotheses are (tangential sigma = half the arc
+    spacing). sigma_v <= sigma_c is one component: (0, sigma_v), no split. sigma_v = 10: five
+    components at 0, +-7, +-14 m/s of 3.5 m/s (the sum's sigma 8.7 m/s: the tails beyond 2 sigma cut).
+    """
+    s = min(sigma_v, sigma_c)
+    spread = math.sqrt(max(sigma_v * sigma_v - s * s, 0.0))
+    m = math.floor(spread / s + 1e-9)  # |2 s j| <= 2 spread
+    if m == 0:
+        return np.zeros(1), sigma_v, np.zeros(1)
+    c = 2.0 * s * np.arange(-m, m + 1, dtype=float)
+    logw = -0.5 * (c / spread) ** 2
+    logw -= math.log(np.exp(logw).sum())
+    return c, s, logw
 
 
 class PathSpread:
@@ -113,7 +164,8 @@ class RingBank:
     RangeEKF (estimation/ekf.py, first order: (1)-(12), iterated (13)-(16) when `iterations` > 1),
     applied row by row; tests/test_estimator.py runs a bank of RangeEKF objects on the same ranges
     and checks states, covariances and weights agree to 1e-9. One pass over 24 hypotheses costs
-    about what one RangeEKF step costs (numpy's per-call overhead, not the arithmetic, dominates).
+    about what one RangeEKF step costs (numpy's per-call overhead, not the arithmetic, dominates);
+    the velocity split's 120 cost ~25% more per range.
     """
 
     def __init__(
@@ -125,15 +177,22 @@ class RingBank:
         radius, sigma_radial = ring_radius(range_m, sigma, observer[2])  # (R5): horizontal
         sigma_t = init.ring_spacing_sigma * 2.0 * math.pi * radius / n  # tangential, m
         sigma_v = init.ring_velocity_sigma
-        x = np.zeros((n, 4))
-        p = np.zeros((n, 4, 4))
+        vt, sigma_vt, logw_v = velocity_split(sigma_v)  # (S1)-(S2): the tangential velocity
+        k = len(vt)
+        x = np.zeros((n * k, 4))
+        p = np.zeros((n * k, 4, 4))
         for i in range(n):  # once per start; written as RangeEKF hypotheses were, to the last bit
             th = 2.0 * math.pi * i / n
             u = np.array([math.cos(th), math.sin(th)])  # observer -> hypothesis
             t = np.array([-u[1], u[0]])
-            p[i, :2, :2] = sigma_radial**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
-            x[i, :2] = observer[0] + radius * u[0], observer[1] + radius * u[1]
-        p[:, 2, 2] = p[:, 3, 3] = sigma_v**2
+            rows = slice(i * k, (i + 1) * k)
+            p[rows, :2, :2] = sigma_radial**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
+            x[rows, :2] = observer[0] + radius * u[0], observer[1] + radius * u[1]
+            if k > 1:  # (S3): split along the tangent, the radial velocity one wide Gaussian
+                x[rows, 2:] = vt[:, None] * t
+                p[rows, 2:, 2:] = sigma_v**2 * np.outer(u, u) + sigma_vt**2 * np.outer(t, t)
+        if k == 1:  # no split: velocity 0 +- sigma_v per axis, exactly as before the split
+            p[:, 2, 2] = p[:, 3, 3] = sigma_v**2
         self.x = x
         self.P = p
         # plain first-order hypotheses: the bank's spread, not a curvature term, covers the ring
@@ -141,13 +200,16 @@ class RingBank:
         self.q = float(config.q)
         self.iterations = int(config.iterations)
         self._second_order = config.second_order
-        self.logw = np.full(n, -math.log(n))
+        if k == 1:
+            self.logw = np.full(n, -math.log(n))
+        else:
+            self.logw = np.tile(logw_v, n) - math.log(n)
         self.time_s = float(time_s)
         self.path = PathSpread((observer[0], observer[1]))
         self.path.add((observer[0], observer[1]))
         self.origin = (float(observer[0]), float(observer[1]))
         self.t0 = float(time_s)
-        self._n0 = n
+        self._n0 = n  # angles around the ring (the arc spacing of reopen)
         self._spacing_sigma = init.ring_spacing_sigma
         self._velocity_sigma = sigma_v
         self._moved = False  # latched by left_hover
@@ -155,6 +217,7 @@ class RingBank:
         self._collapse = init.ring_collapse_weight
         self._min_dev = init.ring_min_path_deviation
         self._min_turn = init.ring_min_turn
+        self._converged_radius = config.converged_radius
         self._health: tuple[np.ndarray, float, str | None] | None = None
 
     def __len__(self) -> int:
@@ -375,11 +438,23 @@ class RingBank:
         return self.path.deviation()
 
     def collapsed(self) -> RangeEKF | None:
-        """The single filter to continue with, once the weights are decisive and the observer
-        has turned enough to rule out the mirror; else None."""
+        """The single filter to continue with, once the weights are decisive, the observer has
+        turned enough to rule out the mirror, and the bank's own estimate (the best hypothesis
+        with the mixture's covariance about it) has a position sigma below `converged_radius`;
+        else None.
+
+        Why the last: weight near the best hypothesis counts every hypothesis within 3 sigma of it,
+        and at 5 m of sigma each that is a cluster 15-20 m wide. ring-start.yaml seed 0 run 188
+        collapsed at 4.9 s onto a hypothesis 16 m off while one 0.5 m off still had weight 0.06: the
+        ranges could not yet tell them apart (the batch MAP over the bank's 49 ranges was 14 m off,
+        cost 42.2 against 48.4 at the truth) but the single EKF said 3.5 m, and was 3-4 m off from 10
+        to 30 s. A bank that is itself converged has no such cluster left."""
         if self.path.deviation() < self._min_dev or self.path.turn() < self._min_turn:
             return None
         if self._near_best_mass() < self._collapse:
+            return None
+        _x, p = self.estimate()
+        if not p[0, 0] + p[1, 1] < self._converged_radius**2:
             return None
         best = self.best()
         best.second_order = self._second_order  # the single filter runs as configured

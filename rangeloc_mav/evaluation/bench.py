@@ -573,7 +573,7 @@ def measure_service(plan: Plan, progress: Any = None) -> tuple[dict[str, float],
         "e2e_lost": idle["lost"],
         "e2e_loaded_samples": len(lat_l),
         "e2e_loaded_lost": loaded["lost"],
-        # the tracker's ring bank (24 EKFs) runs until it collapses, some 10-15 s into the ranges:
+        # the tracker's ring bank (24 angles x 5 velocities) runs until it collapses, some 10-15 s in:
         # the first 15 s of the idle window (750 samples after a ~1 s warm-up) hold that phase
         "e2e_p99_first_15s_ms": _percentile(lat[:750], 99),
         "e2e_p99_after_15s_ms": _percentile(lat[750:], 99) if len(lat) > 750 else math.nan,
