@@ -637,26 +637,41 @@ class _ReferenceBank:
                  obs: tuple[float, float]) -> None:
         n = cfg.init.ring_hypotheses
         sigma_t = cfg.init.ring_spacing_sigma * 2.0 * math.pi * z / n
-        sigma_v = cfg.init.ring_velocity_sigma
-        vt, sigma_vt, logw_v = velocity_split(sigma_v)  # the tangential velocity's Gaussian sum (S1)-(S2)
         self.filters = []
-        logw = []
         for i in range(n):
             th = 2.0 * math.pi * i / n
             u = np.array([math.cos(th), math.sin(th)])
             tn = np.array([-u[1], u[0]])
-            for c, lw in zip(vt, logw_v, strict=True):  # (S3), one velocity component after another
-                p0 = np.zeros((4, 4))
-                p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(tn, tn)
-                if len(vt) == 1:
-                    p0[2, 2] = p0[3, 3] = sigma_v**2
-                else:
-                    p0[2:, 2:] = sigma_v**2 * np.outer(u, u) + sigma_vt**2 * np.outer(tn, tn)
-                x0 = np.array([obs[0] + z * u[0], obs[1] + z * u[1], c * tn[0], c * tn[1]])
-                self.filters.append(RangeEKF(x0, p0, t, cfg.q, False, cfg.iterations))
-                logw.append(lw - math.log(n))
-        self.logw = np.array(logw)
+            p0 = np.zeros((4, 4))
+            p0[:2, :2] = sigma**2 * np.outer(u, u) + sigma_t**2 * np.outer(tn, tn)
+            p0[2, 2] = p0[3, 3] = cfg.init.ring_velocity_sigma**2
+            x0 = np.array([obs[0] + z * u[0], obs[1] + z * u[1], 0.0, 0.0])
+            self.filters.append(RangeEKF(x0, p0, t, cfg.q, False, cfg.iterations))
+        self.logw = np.full(n, -math.log(n))
         self.prune = math.log(cfg.init.ring_prune_weight)
+
+    def split(self, obs: tuple[float, float, float]) -> None:
+        """(S3), one filter at a time: N(m, P) along g = P a / sigma, a = [0, 0, t] the tangential
+        velocity about obs, into velocity_split's components (scaled by 1 / sigma)."""
+        filters, logw = [], []
+        for f, lw in zip(self.filters, self.logw, strict=True):
+            rel = f.x[:2] - np.array(obs[:2])
+            tn = np.array([-rel[1], rel[0]]) / math.hypot(*rel)
+            a = np.concatenate([[0.0, 0.0], tn])
+            sigma = math.sqrt(a @ f.P @ a)
+            g = f.P @ a / sigma
+            c, s, lws = velocity_split(sigma)
+            for cj, lj in zip(c, lws, strict=True):
+                if len(c) == 1:
+                    filters.append(f)
+                    logw.append(lw)
+                    continue
+                pj = f.P - (1.0 - (s / sigma) ** 2) * np.outer(g, g)
+                fj = RangeEKF(f.x + cj / sigma * g, pj, f.time_s, f.q, False, f.iterations)
+                fj.kf.x, fj.kf.P = f.x + cj / sigma * g, 0.5 * (pj + pj.T)
+                filters.append(fj)
+                logw.append(lw + lj)
+        self.filters, self.logw = filters, np.array(logw)
 
     def process(self, z: float, sigma: float, obs: tuple[float, float, float], t: float,
                 gate: float) -> tuple[bool, float]:
@@ -693,8 +708,9 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int, ve
     """RingBank runs all hypotheses as (N, 4) / (N, 4, 4) arrays; on the same ranges (a straight leg,
     then a turn; an outlier every 25th range that every hypothesis gates out; uneven dt) it must give
     the states, covariances, weights, pruning, NIS and estimate of one RangeEKF per hypothesis; once
-    the observer sits exactly on a hypothesis (h = 0: no update, weight -> 0). The default 10 m/s
-    velocity sigma is split along the tangent (5 components per angle); 3 m/s is not split."""
+    the observer sits exactly on a hypothesis (h = 0: no update, weight -> 0). After the first range
+    both banks split the velocity (RingBank.split_velocity, as the tracker does once the observer
+    moves): the default 10 m/s into 5 components per hypothesis; 3 m/s is not split."""
     cfg = EstimatorConfig(q=0.05, iterations=iterations,
                           init=InitConfig(ring_velocity_sigma=velocity_sigma))
     gate = chi2_1_quantile(cfg.gate_probability)
@@ -704,21 +720,24 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int, ve
     z0 = math.hypot(*(obs - tgt))
     new = RingBank(cfg, z0, 1.0, 0.0, (0.0, 0.0, 0.0))
     ref = _ReferenceBank(cfg, z0, 1.0, 0.0, (0.0, 0.0, 0.0))
-    n0 = cfg.init.ring_hypotheses * (5 if velocity_sigma > VELOCITY_SPLIT_SIGMA else 1)
-    assert len(new) == len(ref.filters) == n0
-    np.testing.assert_array_equal(new.logw, ref.logw)
     t, heading, sizes, rejected = 0.0, 0.0, set(), 0
     for k in range(1, 150):
         dt = 0.1 if k % 7 else 0.25
         t += dt
         heading += (0.0 if k < 40 else 0.6) * dt
         obs = obs + 10.0 * dt * np.array([math.cos(heading), math.sin(heading)])
-        if k == 1:  # the observer exactly on a hypothesis of velocity 0: h = 0, its update is skipped
-            still = int(np.flatnonzero((new.x[:, 2:] == 0.0).all(axis=1))[0])
-            obs = new.x[still, :2].copy()
+        if k == 1:  # the observer exactly on hypothesis 0 (velocity 0): h = 0, its update is skipped
+            obs = new.x[0, :2].copy()
         tgt = tgt + vt * dt
         z = math.hypot(*(obs - tgt)) + rng.normal(0.0, 1.0) + (80.0 if k % 25 == 0 else 0.0)
         o = (float(obs[0]), float(obs[1]), 0.0)
+        if k == 2:  # the velocity split, from a moved observer (at k = 1 it sits on hypothesis 0)
+            before = len(new)
+            new.split_velocity(o)
+            ref.split(o)
+            k_split = 5 if velocity_sigma > VELOCITY_SPLIT_SIGMA else 1
+            assert len(new) == len(ref.filters) == before * k_split
+            np.testing.assert_allclose(new.logw, ref.logw, rtol=1e-12, atol=1e-12)
         a = new.process(z, 1.0, o, t, gate)
         b = ref.process(z, 1.0, o, t, gate)
         assert a[0] == b[0] and a[1] == pytest.approx(b[1], rel=1e-9, abs=1e-9)
@@ -743,7 +762,7 @@ def test_vectorised_ring_bank_matches_per_hypothesis_filters(iterations: int, ve
         np.testing.assert_array_equal(best.P, new.P[best_i])
         assert best.time_s == t and not best.second_order
     assert rejected >= 4  # the outliers were gated
-    assert len(sizes) > 3 and min(sizes) < n0  # pruning happened, in steps: the masks were exercised
+    assert len(sizes) > 3 and min(sizes) < cfg.init.ring_hypotheses  # pruning happened, in steps
 
 
 def test_tracker_update_is_frozen() -> None:

@@ -15,13 +15,15 @@ The velocity is split too (velocity_split, (S1)-(S3)). Along the line of sight i
 rate, which the ranges measure almost linearly within a second; across it (the tangent t) it is seen
 only as the line of sight turns, and a first-order EKF with 10 m/s of tangential sigma linearises
 each range at a position that drifts 10 m per second: the hypothesis nearest the truth became
-inconsistent and was pruned. So each angle carries the Gaussian sum of velocity_split along t:
+inconsistent and was pruned. So once the observer sets off, each hypothesis becomes the Gaussian
+sum of velocity_split along t (RingBank.split_velocity; at a fresh ring):
 
     (S3) x_ij = [p_i, c_j t_i],  P_ij(velocity) = sigma_v^2 u_i u_i^T + s^2 t_i t_i^T,
-         w_ij = w_j / ring_hypotheses
+         w_ij = w_i w_j
 
-(24 angles x 5 velocities for the default 10 m/s; a `ring_velocity_sigma` at or below
-VELOCITY_SPLIT_SIGMA is not split: its hypotheses are those from before the split, to the last bit).
+(24 angles x 5 velocities for the default 10 m/s). A `ring_velocity_sigma` at or below
+VELOCITY_SPLIT_SIGMA is not split, and neither is a bank that ran on a hover (it is reopened
+instead, as before the split): its hypotheses are those from before the split, to the last bit.
 
 The mirror ambiguity: while the observer flies a straight line, a target and its mirror image
 across that line (with mirrored velocity, still a constant-velocity target) give identical
@@ -70,7 +72,8 @@ def prior_filter(
 # 98.0% and 98.5 / 99.0% with the 30 and 38 m runs left; 2.5, 3.5, 5 and 7 m/s (7, 5, 3, 3 components)
 # 99.0-100% on both; a ring start on fast-target.yaml (12 m/s) and slow-observer.yaml (band), 100 runs:
 # 3.5 m/s best at 30 s (85 / 96% against 79 / 95% with 7). An isotropic split (7 velocities x 24
-# angles) did as well as 3.5 m/s along the tangent, with 40% more hypotheses.
+# angles) did as well as 3.5 m/s along the tangent, with 40% more hypotheses. (Measured with the split
+# at the first range; it now comes with the second, once the observer has moved: figures within 0.5%.)
 VELOCITY_SPLIT_SIGMA = 3.5
 
 
@@ -177,22 +180,15 @@ class RingBank:
         radius, sigma_radial = ring_radius(range_m, sigma, observer[2])  # (R5): horizontal
         sigma_t = init.ring_spacing_sigma * 2.0 * math.pi * radius / n  # tangential, m
         sigma_v = init.ring_velocity_sigma
-        vt, sigma_vt, logw_v = velocity_split(sigma_v)  # (S1)-(S2): the tangential velocity
-        k = len(vt)
-        x = np.zeros((n * k, 4))
-        p = np.zeros((n * k, 4, 4))
+        x = np.zeros((n, 4))
+        p = np.zeros((n, 4, 4))
         for i in range(n):  # once per start; written as RangeEKF hypotheses were, to the last bit
             th = 2.0 * math.pi * i / n
             u = np.array([math.cos(th), math.sin(th)])  # observer -> hypothesis
             t = np.array([-u[1], u[0]])
-            rows = slice(i * k, (i + 1) * k)
-            p[rows, :2, :2] = sigma_radial**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
-            x[rows, :2] = observer[0] + radius * u[0], observer[1] + radius * u[1]
-            if k > 1:  # (S3): split along the tangent, the radial velocity one wide Gaussian
-                x[rows, 2:] = vt[:, None] * t
-                p[rows, 2:, 2:] = sigma_v**2 * np.outer(u, u) + sigma_vt**2 * np.outer(t, t)
-        if k == 1:  # no split: velocity 0 +- sigma_v per axis, exactly as before the split
-            p[:, 2, 2] = p[:, 3, 3] = sigma_v**2
+            p[i, :2, :2] = sigma_radial**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
+            x[i, :2] = observer[0] + radius * u[0], observer[1] + radius * u[1]
+        p[:, 2, 2] = p[:, 3, 3] = sigma_v**2  # split once the observer moves (split_velocity)
         self.x = x
         self.P = p
         # plain first-order hypotheses: the bank's spread, not a curvature term, covers the ring
@@ -200,10 +196,7 @@ class RingBank:
         self.q = float(config.q)
         self.iterations = int(config.iterations)
         self._second_order = config.second_order
-        if k == 1:
-            self.logw = np.full(n, -math.log(n))
-        else:
-            self.logw = np.tile(logw_v, n) - math.log(n)
+        self.logw = np.full(n, -math.log(n))
         self.time_s = float(time_s)
         self.path = PathSpread((observer[0], observer[1]))
         self.path.add((observer[0], observer[1]))
@@ -212,7 +205,7 @@ class RingBank:
         self._n0 = n  # angles around the ring (the arc spacing of reopen)
         self._spacing_sigma = init.ring_spacing_sigma
         self._velocity_sigma = sigma_v
-        self._moved = False  # latched by left_hover
+        self._moved = False  # latched by left_hover: the observer has left where the bank started
         self._prune = math.log(init.ring_prune_weight)
         self._collapse = init.ring_collapse_weight
         self._min_dev = init.ring_min_path_deviation
@@ -240,6 +233,59 @@ class RingBank:
         self.P[:, :2, :2] += sigma_t[:, None, None] ** 2 * np.einsum("ij,ik->ijk", t, t)
         self.P[:, 2, 2] += self._velocity_sigma**2
         self.P[:, 3, 3] += self._velocity_sigma**2
+        self._health = None
+
+    @property
+    def moved(self) -> bool:
+        """The observer has left HOVER_RADIUS_M of where the bank started (latched by left_hover)."""
+        return self._moved
+
+    def split_velocity(self, observer: Geometry) -> None:
+        """(S3): every hypothesis as a Gaussian sum along its tangential velocity (the tangent t
+        of the ring through it, about the current observer; velocity_split of its variance there).
+
+        With a = [0, 0, t], sigma^2 = a^T P a and g = P a / sigma, a Gaussian is exactly
+            N(x; m, P) = integral N(z; 0, 1) N(x; m + g z, P - g g^T) dz
+        and z ~ N(0, 1) is replaced by velocity_split's sum, scaled by 1 / sigma:
+            m_j = m + (c_j / sigma) g,  P_j = P - (1 - (s / sigma)^2) g g^T,  w_j = w w_j'
+        (at a fresh ring: velocity c_j t +- s along t, the radial velocity untouched). A hypothesis
+        whose tangential sigma is at or below VELOCITY_SPLIT_SIGMA stays one Gaussian, unchanged.
+
+        The tracker splits once, on the first range from HOVER_RADIUS_M or more away from where the
+        bank started, and only a bank that had not yet run HOVER_RESTART_S there (every offline
+        start: the observer moves at once). Measured on the live stub flights (ring-start, seed 3,
+        8x; final error, e2e bound 6 m): split at the first range, a bank on the ArduPilot flights'
+        20 s on the ground and climb went wrong (4 of 16 ended 6-28 m off: the hypotheses' ±14 m/s
+        tangential components circle the hovering observer); split after the hover's reopen, 16 of
+        16 ArduPilot flights ended within 1 m, but the real PX4 slant recording (tests/
+        test_replay_slant.py, 16 s hover) collapsed 25 m off with 1.9 m of sigma (16.9 m from 30 s);
+        reopened as before and not split: 16 of 16 ArduPilot and 12 of 12 PX4 flights within 1 m,
+        the recordings 0.74 / 1.60 m."""
+        xs, ps, lws = [], [], []
+        for i in range(len(self)):
+            dn, de = self.x[i, 0] - observer[0], self.x[i, 1] - observer[1]
+            r = math.hypot(dn, de)
+            if r < 1e-9:  # on top of the observer: no tangent to split along
+                xs.append(self.x[i : i + 1])
+                ps.append(self.P[i : i + 1])
+                lws.append(self.logw[i : i + 1])
+                continue
+            a = np.array([0.0, 0.0, -de / r, dn / r])
+            pa = self.P[i] @ a
+            sigma = math.sqrt(max(float(a @ pa), 0.0))
+            c, s, logw = velocity_split(sigma)
+            if len(c) == 1:
+                xs.append(self.x[i : i + 1])
+                ps.append(self.P[i : i + 1])
+                lws.append(self.logw[i : i + 1])
+                continue
+            g = pa / sigma
+            xs.append(self.x[i] + (c / sigma)[:, None] * g)
+            pj = self.P[i] - (1.0 - (s / sigma) ** 2) * np.outer(g, g)
+            ps.append(np.repeat((0.5 * (pj + pj.T))[None], len(c), axis=0))
+            lws.append(self.logw[i] + logw)
+        self.x, self.P = np.concatenate(xs), np.concatenate(ps)
+        self.logw = np.concatenate(lws)
         self._health = None
 
     def left_hover(self, observer: Geometry) -> bool:

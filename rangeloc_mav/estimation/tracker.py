@@ -25,6 +25,7 @@ RingBank.HOVER_RADIUS_M of where it started) has its hypotheses' tangential and 
 covariance reopened on the first range after the observer leaves: ranges from one point say
 nothing about the bearing, yet the hypotheses gain spurious information from them
 (RingBank.left_hover, RingBank.reopen). Not a re-initialisation (states and weights are kept).
+A bank whose observer set off at once has its velocity prior split instead (RingBank.split_velocity).
 
 Readings that are not measurements (check_range: NaN/inf time or range, range <= 0, outside
 [min_range, max_range], bad sigma; or a non-finite observer position) are rejected before any
@@ -220,12 +221,16 @@ class TargetTracker:
         if m.time_s - t > cfg.max_predict_gap:
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "gap longer than max_predict_gap")
 
-        if self._bank is not None and self._bank.left_hover(obs):
-            # the bank ran on ranges from a hovering observer, which fix the range and its rate but
-            # not the bearing, and gave its hypotheses spurious information: reopen their
-            # tangential and velocity covariance (RingBank.reopen), then process this range
-            log.debug("ring bank reopened at t=%.3f: the observer left its hover", m.time_s)
-            self._bank.reopen(obs)
+        bank = self._bank
+        if bank is not None and not bank.moved:
+            if bank.left_hover(obs):
+                # the bank ran on ranges from a hovering observer, which fix the range and its rate
+                # but not the bearing, and gave its hypotheses spurious information: reopen their
+                # tangential and velocity covariance (RingBank.reopen)
+                log.debug("ring bank reopened at t=%.3f: the observer left its hover", m.time_s)
+                bank.reopen(obs)
+            elif bank.moved:  # set off at once: split the velocity prior (RingBank.split_velocity)
+                bank.split_velocity(obs)
         if self._bank is not None:
             ok, nis = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
             health = self._bank.health(cfg.max_position_sigma) if ok else None
