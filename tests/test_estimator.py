@@ -354,6 +354,33 @@ def test_batch_start_leaves_a_wrong_mode_for_the_prior_means(cold_start: bool,
         assert rec.reinitialisations >= 1 and late > 20.0  # the baseline really is worse
 
 
+@pytest.mark.parametrize("upper_bound", [True, False])
+def test_a_low_reading_of_the_learned_noise_does_not_restart_a_good_track(
+        upper_bound: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """paper.yaml, analytic, the radio's sigma 2 m and the filter told 1 m (benchmarks/noise_study.py,
+    seed 5, run 148): the learned sigma reads 1.44-1.57 m from 5 s to 8 s (49-79 triplets, a 1.8-sigma
+    low draw), every NIS is inflated by (2 / 1.5)^2 and, judged against the point estimate, the window
+    mean reaches 3.4 at 8 s: the monitor restarted a track that was 1.0 m off, and the ring was 127 m
+    off at 10 s. Judged against the estimate's upper 2-sigma bound (noise.py (N5)) it does not."""
+    from rangeloc_sim.scenario import load_scenario
+
+    from rangeloc_mav.estimation.noise import RangeNoiseEstimator
+    from rangeloc_mav.evaluation.closed_loop import estimator_config, run_closed_loop, run_seed
+    from rangeloc_mav.resources import config_file
+
+    if not upper_bound:  # the point estimate (before)
+        monkeypatch.setattr(RangeNoiseEstimator, "upper_scale_sq", property(lambda self: self.scale**2))
+    paper = load_scenario(config_file("scenarios", "paper.yaml"))
+    world = dataclasses.replace(paper, sensor=dataclasses.replace(paper.sensor, sigma=2.0))
+    rec = run_closed_loop(world, "analytic", run_seed(5, 148),
+                          estimator=dataclasses.replace(estimator_config(paper), sigma_r=1.0))
+    worst = float(np.nanmax(rec.error_m[rec.time_s >= 6.0]))
+    if upper_bound:
+        assert rec.reinitialisations == 0 and worst < 3.0, (rec.reinitialisations, worst)
+    else:
+        assert rec.reinitialisations >= 1 and worst > 20.0, (rec.reinitialisations, worst)
+
+
 def test_nan_in_filter_reinitialises() -> None:
     tr = _started_tracker()
     tr.filter.kf.P = np.full((4, 4), np.nan)
@@ -409,18 +436,14 @@ def test_nees_consistency_moving() -> None:
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
-@pytest.mark.parametrize("told", [
-    0.5,
-    pytest.param(2.0, marks=pytest.mark.xfail(strict=True, reason=(
-        "issue 16, not yet met: told 2 m (truth 1 m) 88% of steps inside, mean 3.70 when this was "
-        "written; 43%, mean 3.46 at b235913 and since (underconfident: the learned sigma comes down "
-        "to the truth only slowly, estimation/noise.py PRIOR_WEIGHT_DOWN). Told the truth: 98%, 4.01"))),
-])
+@pytest.mark.parametrize("told", [0.5, 2.0])
 def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise
-    (estimation/noise.py) and should stay consistent. Told 0.5 m: 96% of steps inside, mean 4.08
+    (estimation/noise.py) and should stay consistent. Told 0.5 m: 95% of steps inside, mean 4.07
     (73% and 4.51 before the ring bank's velocity split: run 98 is restarted by the consistency
-    monitor at 12 s, and its ring bank then reached NEES 550)."""
+    monitor at 12 s, and its ring bank then reached NEES 550). Told 2 m: 95%, mean 3.83 (43% and
+    3.46 while a quieter radio was learned with a prior weight of 10 and the estimate's upper
+    2-sigma bound: underconfident for 30 s). Told the truth: 97%, 4.01."""
     def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
         return TrackerFilter(x0, q, sigma_r=told)
 

@@ -177,12 +177,12 @@ class TargetTracker:
         return self._window_mean()
 
     def _window_mean(self) -> float:
-        """Mean NIS of the window, each range's NIS scaled down to the range noise learned by now
-        (the window holds (NIS, scale^2) of each range's time): while the noise is being learned, a
-        NIS against too small a noise says "more noise than I was told", not "wrong filter". Never
-        scaled up: an early noise estimate that an outlier inflated must not turn old ranges into
-        evidence against the filter."""
-        now = self.noise.scale**2
+        """Mean NIS of the window, each range's NIS scaled down to the range noise learned by now,
+        at its upper 2-sigma bound (the window holds (NIS, scale^2) of each range's time): while
+        the noise is being learned, a NIS against too small a noise says "more noise than I was
+        told", not "wrong filter". Never scaled up: an early noise estimate that an outlier
+        inflated must not turn old ranges into evidence against the filter."""
+        now = self.noise.upper_scale_sq
         return sum(nis * min(1.0, s2 / now) for nis, s2 in self._nis) / len(self._nis)
 
     def _consistent(self) -> bool:
