@@ -4,14 +4,16 @@ Each repetition runs the four flights that fly the guidance against the SITL stu
 final error (pymavlink and MAVSDK backends, PX4 and ArduPilot flavours) in one pytest process:
     tests/test_service_e2e.py::test_target_localised_and_turn_limit_holds[px4|ardupilot]
     tests/test_mavsdk_backend.py::test_target_localised_turn_limit_and_tlog[px4|ardupilot]
-CI runs them once, as part of the suite. Run: python scripts/repeat_e2e.py [--repeat N]
-(about 1.5 min per repetition on 2 cores).
+CI runs them once, as part of the suite. Run: python scripts/repeat_e2e.py [--repeat N] [--keep DIR]
+(about 35 s per repetition on 2 cores). With --keep, a failing repetition's pytest output and temp
+dirs (the flights' tlogs, truth CSVs and service logs) stay in DIR/repetition-N.
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -27,13 +29,18 @@ FLIGHTS = [
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=50)
-    n = ap.parse_args().repeat
+    ap.add_argument("--keep", type=Path, default=None, help="keep failing repetitions' logs and tlogs here")
+    args = ap.parse_args()
+    n, keep = args.repeat, args.keep
+    if keep is not None:
+        keep.mkdir(parents=True, exist_ok=True)
     passed = failed = streak = best = 0
     failures: list[str] = []
     t0 = time.monotonic()
     for i in range(1, n + 1):
-        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rf", *FLIGHTS],
-                           cwd=REPO, capture_output=True, text=True)
+        where = [] if keep is None else ["--basetemp", str(keep / f"repetition-{i}")]
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rf", *where,
+                            *FLIGHTS], cwd=REPO, capture_output=True, text=True)
         out = p.stdout
         ok = sum(int(x) for x in re.findall(r"(\d+) passed", out[-400:]))
         bad = re.findall(r"^FAILED (\S+)", out, re.M)
@@ -41,6 +48,11 @@ def main() -> int:
         passed += ok
         failed += len(bad) + errors
         failures += [f"repetition {i}: {b}" for b in bad]
+        if keep is not None:
+            if bad or errors:
+                (keep / f"repetition-{i}" / "pytest.txt").write_text(out + p.stderr)
+            else:
+                shutil.rmtree(keep / f"repetition-{i}", ignore_errors=True)
         streak = streak + 1 if not bad and not errors and ok == 4 else 0
         best = max(best, streak)
         print(f"repetition {i}/{n}: {ok} passed, {len(bad) + errors} failed "

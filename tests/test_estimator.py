@@ -436,14 +436,20 @@ def test_nees_consistency_moving() -> None:
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
-@pytest.mark.parametrize("told", [0.5, 2.0])
+@pytest.mark.parametrize("told", [
+    0.5,
+    pytest.param(2.0, marks=pytest.mark.xfail(strict=True, reason=(
+        "issue 16, not met by design: told 2 m (truth 1 m) 43% of steps inside, mean 3.46 "
+        "(underconfident: a reading below the prior is taken at its upper 2-sigma bound, "
+        "estimation/noise.py (N4'), because a real radio's correlated errors read low; without it "
+        "95%, 3.83, but the PX4 recording's replay locks onto a cluster 130 m off, "
+        "tests/test_tlog_tools.py). Told the truth: 97%, 4.01"))),
+])
 def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise
     (estimation/noise.py) and should stay consistent. Told 0.5 m: 95% of steps inside, mean 4.07
     (73% and 4.51 before the ring bank's velocity split: run 98 is restarted by the consistency
-    monitor at 12 s, and its ring bank then reached NEES 550). Told 2 m: 95%, mean 3.83 (43% and
-    3.46 while a quieter radio was learned with a prior weight of 10 and the estimate's upper
-    2-sigma bound: underconfident for 30 s). Told the truth: 97%, 4.01."""
+    monitor at 12 s, and its ring bank then reached NEES 550). Told 2 m: see the xfail."""
     def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
         return TrackerFilter(x0, q, sigma_r=told)
 

@@ -15,9 +15,13 @@ noise (the curvature term r'' dt^2 is 0.02 m at 8 m/s 30 m out, 10 Hz), and what
          of, or a dropout's edge moves it little, and it keeps most of the efficiency of a plain
          mean square; 0.9776 = E[min(X^2, 2.5^2)] for a standard normal X)
     (N4) sigma^2 = (n0 sigma_0^2 + n sigma_d^2) / (n0 + n)
-         sigma_0 the prior (the configured sigma_r, or the message's covariance), worth n0 triplets
-         (5: a guess good to a factor of 2; 1 for a message's covariance)
-    (N4') over the first EARLY_TRIPLETS, a sigma_d below the prior is taken at its upper bound (N5)
+         sigma_0 the prior (the configured sigma_r, or the message's covariance), worth n0 triplets;
+         n0 is asymmetric: small when the ranges say "noisier than told" (an over-trusting filter
+         pulls its estimate away and restarts), large when they say "quieter" (a filter told too
+         much noise is merely slow, and a few triplets that happen to be quiet must not make it
+         over-trust)
+    (N4') a sigma_d below the prior is taken at its upper bound (N5), and at most the prior: a
+         real radio's correlated errors read as less noise than there is
     (N5) sigma_hi^2 = sigma^2 (1 + 2 sqrt(3 / n))
          the estimate's upper 2-sigma bound (relative sd sqrt(2 / n_eff), n_eff ~ n / 1.5): the
          filters use sigma; the consistency monitor judges a filter's NIS against sigma_hi, so a
@@ -49,18 +53,17 @@ STEADY = 50
 REFRESH = 10
 # triplets spanning more than this (s) are skipped: across a gap the range is not a line
 MAX_SPAN_S = 0.6
-# weight of the prior sigma, in triplets: the configured sigma_r is a user's guess good to a factor
-# of 2 (5 triplets: half the say after 0.5 s at 10 Hz). The same both ways: 10 when the ranges are
-# quieter than told, with the estimate's upper 2-sigma bound taken throughout, left a filter told 2x
-# the noise underconfident for 30 s (NEES 3.46 against 4, tests/test_estimator.py); the bound is now
-# taken over the start only (EARLY_TRIPLETS), and the consistency monitor allows for the estimate's
-# own uncertainty (`upper_scale_sq`)
-PRIOR_WEIGHT = 5.0
-# over the first this-many triplets (5 s at 10 Hz: the batch start's window, where the filter
-# commits to a mode) a reading below the prior is taken at its upper 2-sigma bound (N4'): a truthful
-# filter whose noise read 0.89 there was sent to a wrong mode and restarted (paper.yaml band, seed
-# 100, run 839, 1 in 1000); after it, the point estimate (a filter told 2x the noise is consistent)
-EARLY_TRIPLETS = 50
+# weight of the prior sigma, in triplets, when the ranges are noisier than it: the configured sigma_r
+# is a user's guess good to a factor of 2 (5 triplets: half the say after 0.5 s at 10 Hz) ...
+PRIOR_WEIGHT_UP = 5.0
+# ... and when they are quieter (10: half the say after 1 s; 50 left a filter told 2x the noise
+# underconfident for 30 s: NEES 3.5 against 4). Going down, (N4') as well: a difference estimate reads
+# a real radio's correlated errors as less noise than there is (the PX4 recording: 0.88 of the
+# configured 1 m; taken at face value its ring bank locked onto a cluster 130 m off,
+# tests/test_tlog_tools.py), and a truthful filter whose noise read 0.89 in its first 5 s went to
+# a wrong mode and restarted (paper.yaml band, seed 100, run 839). The price: a filter told 2x the
+# noise stays underconfident (tests/test_estimator.py, a strict xfail)
+PRIOR_WEIGHT_DOWN = 10.0
 # The message's covariance is a hint (it cannot even express more than 16 cm, MAVLINK.md): 1 triplet
 MESSAGE_PRIOR_WEIGHT = 1.0
 _MAD_TO_SIGMA = 1.4826
@@ -132,9 +135,13 @@ class RangeNoiseEstimator:
             if n < MIN_MEDIAN:  # a median of a few is the outlier itself: cap it at CAP nominal sigmas
                 c = min(c, CAP)
             sd2 = sum(min(v, c) ** 2 for v in u) / (n * _WINSOR_MEAN_SQUARE)
-            n0 = MESSAGE_PRIOR_WEIGHT if self._message_sigma else PRIOR_WEIGHT
-            if sd2 < 1.0 and n < EARLY_TRIPLETS:
-                sd2 = min(1.0, sd2 * (1.0 + 2.0 * math.sqrt(3.0 / n)))  # (N4'), its upper bound (N5)
+            if self._message_sigma:
+                n0 = MESSAGE_PRIOR_WEIGHT
+            elif sd2 > 1.0:
+                n0 = PRIOR_WEIGHT_UP
+            else:
+                n0 = PRIOR_WEIGHT_DOWN
+                sd2 = min(1.0, sd2 * (1.0 + 2.0 * math.sqrt(3.0 / n)))  # (N4'): its upper bound (N5)
             lo, hi = MESSAGE_SCALE_BOUNDS if self._message_sigma else SCALE_BOUNDS
             self._scale = min(max(math.sqrt((n0 + n * sd2) / (n0 + n)), lo), hi)  # (N4), bounded
 
