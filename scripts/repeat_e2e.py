@@ -31,7 +31,8 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=50)
     ap.add_argument("--keep", type=Path, default=None, help="keep failing repetitions' logs and tlogs here")
     args = ap.parse_args()
-    n, keep = args.repeat, args.keep
+    n = args.repeat
+    keep = None if args.keep is None else args.keep.resolve()  # pytest runs in REPO
     if keep is not None:
         keep.mkdir(parents=True, exist_ok=True)
     passed = failed = streak = best = 0
@@ -49,7 +50,8 @@ def main() -> int:
         failed += len(bad) + errors
         failures += [f"repetition {i}: {b}" for b in bad]
         if keep is not None:
-            if bad or errors:
+            if bad or errors or p.returncode != 0:
+                (keep / f"repetition-{i}").mkdir(parents=True, exist_ok=True)  # none if nothing ran
                 (keep / f"repetition-{i}" / "pytest.txt").write_text(out + p.stderr)
             else:
                 shutil.rmtree(keep / f"repetition-{i}", ignore_errors=True)

@@ -442,8 +442,9 @@ def test_nees_consistency_moving() -> None:
         "issue 16, not met by design: told 2 m (truth 1 m) 43% of steps inside, mean 3.46 "
         "(underconfident: a reading below the prior is taken at its upper 2-sigma bound, "
         "estimation/noise.py (N4'), because a real radio's correlated errors read low; without it "
-        "95%, 3.83, but the PX4 recording's replay locks onto a cluster 130 m off, "
-        "tests/test_tlog_tools.py). Told the truth: 97%, 4.01"))),
+        "with one prior weight of 5 and no bound 95%, 3.83, but a truthful paper.yaml run goes to a "
+        "wrong mode, and with the bound over the first 5 s only the PX4 offboard recording's replay "
+        "locks onto a cluster 130 m off, tests/test_tlog_tools.py). Told the truth: 96%, 3.88"))),
 ])
 def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise

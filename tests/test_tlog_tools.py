@@ -45,6 +45,10 @@ RECORDING_ESTIMATOR = EstimatorConfig(q=0.001, range_geometry="horizontal")
 # 12 s onto a cluster 10 m off and q = 0.001 corrects it only slowly (2-5 m from 44 s); over 100
 # ring-start runs the same change lifted "< 2 m at 15 s" from 90% to 96-97% and left no run above
 # 10 m after 20 s, so the single replay's regression is kept visible here, with its own bound.
+# The PX4 flight also holds the range noise's learning to its word (estimation/noise.py (N4')): its
+# radio's correlated errors read 0.88 of the configured 1 m, and a noise estimate taken at face value
+# there (tried: the upper bound on a low reading over the first 5 s only) left the ring bank on a
+# cluster 130 m off from 40 s.
 SETTLED_FROM_S = 40.0
 SETTLED_BOUND_M = {"ardupilot-guided": 4.0, "px4-offboard": 8.0}
 FINAL_BOUND_M = 2.5

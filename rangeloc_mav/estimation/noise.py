@@ -20,12 +20,15 @@ noise (the curvature term r'' dt^2 is 0.02 m at 8 m/s 30 m out, 10 Hz), and what
          pulls its estimate away and restarts), large when they say "quieter" (a filter told too
          much noise is merely slow, and a few triplets that happen to be quiet must not make it
          over-trust)
-    (N4') a sigma_d below the prior is taken at its upper bound (N5), and at most the prior: a
-         real radio's correlated errors read as less noise than there is
+    (N4') when sigma_d^2 < sigma_0^2: sigma_d^2 <- min(sigma_0^2, sigma_d^2 (1 + 2 sqrt(3 / n)))
+         (its upper 2-sigma bound, as (N5)): a real radio's correlated errors read as less noise
+         than there is
     (N5) sigma_hi^2 = sigma^2 (1 + 2 sqrt(3 / n))
          the estimate's upper 2-sigma bound (relative sd sqrt(2 / n_eff), n_eff ~ n / 1.5): the
          filters use sigma; the consistency monitor judges a filter's NIS against sigma_hi, so a
-         learned noise that happens to read low does not restart a good track
+         learned noise that happens to read low does not restart a good track (on a low reading
+         (N4') has already raised sigma; the monitor is lenient twice there, on purpose: a filter
+         told too much noise is never the one to restart)
 
 This is a difference-based variance estimator (Rice 1984; Gasser, Sroka & Jennen-Steinmetz 1986),
 the model-free counterpart of the variational-Bayes adaptive filter's residual update (Sarkka &
@@ -56,15 +59,15 @@ MAX_SPAN_S = 0.6
 # weight of the prior sigma, in triplets, when the ranges are noisier than it: the configured sigma_r
 # is a user's guess good to a factor of 2 (5 triplets: half the say after 0.5 s at 10 Hz) ...
 PRIOR_WEIGHT_UP = 5.0
-# ... and when they are quieter (10: half the say after 1 s; 50 left a filter told 2x the noise
-# underconfident for 30 s: NEES 3.5 against 4). Going down, (N4') as well: a difference estimate reads
-# a real radio's correlated errors as less noise than there is (the PX4 recording: 0.88 of the
-# configured 1 m; taken at face value its ring bank locked onto a cluster 130 m off,
-# tests/test_tlog_tools.py), and a truthful filter whose noise read 0.89 in its first 5 s went to
-# a wrong mode and restarted (paper.yaml band, seed 100, run 839). The price: a filter told 2x the
-# noise stays underconfident (tests/test_estimator.py, a strict xfail)
+# ... and when they are quieter (10: half the say after 1 s). Going down, (N4') as well: a
+# difference estimate reads a real radio's correlated errors as less noise than there is (the PX4
+# offboard recording, tests/test_tlog_tools.py: 0.88 of the configured 1 m; taken at face value its
+# ring bank locked onto a cluster 130 m off), and with one weight of 5 and no bound a truthful filter
+# whose noise read 0.89 in its first 5 s went to a wrong mode and restarted (paper.yaml band, seed
+# 100, run 839). The price: a filter told 2x the noise stays underconfident, NEES 3.46 against 4
+# (tests/test_estimator.py, a strict xfail)
 PRIOR_WEIGHT_DOWN = 10.0
-# The message's covariance is a hint (it cannot even express more than 16 cm, MAVLINK.md): 1 triplet
+# The message's covariance is a hint (it cannot even express more than 16 cm, docs/mavlink.md): 1 triplet
 MESSAGE_PRIOR_WEIGHT = 1.0
 _MAD_TO_SIGMA = 1.4826
 # The learned scale stays within these bounds of the prior: a configured sigma_r is a guess good to
@@ -147,7 +150,7 @@ class RangeNoiseEstimator:
 
     @property
     def scale(self) -> float:
-        """sigma / sigma_0 by (N3)-(N4)."""
+        """sigma / sigma_0 by (N3)-(N4'), bounded."""
         return self._scale
 
     @property
