@@ -859,12 +859,14 @@ def test_origin_shift_end_to_end_at_the_default_jump_reset_after(tmp_path: Path)
     port = free_udp_port()
     cfg = fake_config(port, tmp_path)
     fake = _ShiftingAutopilot(port, shift_at=0.0)
-    fake.shift_at = fake.t() + 6.0
+    # 10 s before the shift: on a loaded machine the service's first decision came at 4.6 s, and 6 s
+    # left 15 decisions before it (scripts/loaded_suite.sh)
+    fake.shift_at = fake.t() + 10.0
 
     async def main() -> None:
         tr = await open_fake(fake)
         try:
-            await fake.run(14.0)
+            await fake.run(18.0)
         finally:
             tr.close()
 
