@@ -276,8 +276,11 @@ def test_estimator_divergence_on_nonsense_ranges(tmp_path: Path) -> None:
     rng = random.Random(5)
     nonsense = (1.0, 4.0)
 
+    sent_nonsense = [0]
+
     def range_fn(t: float, r: float) -> int:
         if nonsense[0] <= t - t0[0] < nonsense[1]:
+            sent_nonsense[0] += 1
             return rng.choice([rng.randrange(50, 60000), 51, 59999])
         return round(r * 100)
 
@@ -285,9 +288,11 @@ def test_estimator_divergence_on_nonsense_ranges(tmp_path: Path) -> None:
     port = free_udp_port()
     cfg = fake_config(port, tmp_path)
     fake = FakeAutopilot(port, range_fn=range_fn)
-    t0[0] = fake.t()
 
     async def main() -> None:
+        # the window counts from the flight's start, not from before the service started: under two
+        # busy loops the service took more than 4 s to come up and no nonsense was ever sent
+        t0[0] = fake.t()
         tr = await open_fake(fake)
         try:
             await fake.run(6.0, range_hz=20.0)
@@ -298,6 +303,7 @@ def test_estimator_divergence_on_nonsense_ranges(tmp_path: Path) -> None:
         asyncio.run(main())
         assert svc.stop() == 0
     s = svc.summary()
+    assert sent_nonsense[0] >= 50, sent_nonsense  # 3 s at 20 Hz
     assert s["handler_errors"] == 0 and s["setpoints_nonfinite"] == 0
     assert s.get("estimator", {}).get("reinitialisations", 0) >= 1, s
     sps = sent_setpoints(tlog_records(tmp_path))
