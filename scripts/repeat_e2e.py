@@ -12,6 +12,7 @@ dirs (the flights' tlogs, truth CSVs and service logs) stay in DIR/repetition-N.
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import shutil
 import subprocess
@@ -37,16 +38,19 @@ def main() -> int:
         keep.mkdir(parents=True, exist_ok=True)
     passed = failed = streak = best = 0
     failures: list[str] = []
+    final_errors: dict[str, list[float]] = {}  # "backend autopilot" -> final errors (m), every flight
     t0 = time.monotonic()
     for i in range(1, n + 1):
         where = [] if keep is None else ["--basetemp", str(keep / f"repetition-{i}")]
-        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rf", *where,
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfP", *where,
                             *FLIGHTS], cwd=REPO, capture_output=True, text=True)
         out = p.stdout
         ok = sum(int(x) for x in re.findall(r"(\d+) passed", out[-400:]))
         bad = re.findall(r"^FAILED (\S+)", out, re.M)
         errors = sum(int(x) for x in re.findall(r"(\d+) error", out[-400:]))
         passed += ok
+        for flight, err in re.findall(r"^E2E final error (\w+ \w+): (\S+) m", out, re.M):
+            final_errors.setdefault(flight, []).append(math.inf if err == "None" else float(err))
         failed += len(bad) + errors
         failures += [f"repetition {i}: {b}" for b in bad]
         if keep is not None:
@@ -63,6 +67,10 @@ def main() -> int:
           f"{best} (of {n})")
     for f in failures:
         print("  " + f)
+    for flight, errs in sorted(final_errors.items()):
+        srt = sorted(errs)
+        print(f"final error {flight}: {len(errs)} flights, median {srt[len(srt) // 2]:.2f} m, "
+              f"worst {max(errs):.2f} m, above 3 m: {sum(e > 3.0 for e in errs)}")
     return 0 if failed == 0 else 1
 
 

@@ -93,6 +93,7 @@ def test_demo_has_backend_flag() -> None:
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) -> None:
     r = fly(tmp_path, autopilot)
+    print(f"E2E final error mavsdk {autopilot}: {r['final_error_m']} m")  # scripts/repeat_e2e.py reads it
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
     assert "tracking" in r["states"]
     assert r["ranges_accepted"] > 100

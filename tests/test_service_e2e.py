@@ -79,6 +79,7 @@ def test_target_localised_and_turn_limit_holds(
     autopilot: str, px4_flight: dict[str, Any], tmp_path: Path
 ) -> None:
     r = px4_flight if autopilot == "px4" else fly(tmp_path, "ardupilot")
+    print(f"E2E final error pymavlink {autopilot}: {r['final_error_m']} m")  # scripts/repeat_e2e.py reads it
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
     assert "tracking" in r["states"]
     assert r["ranges_accepted"] > 100
