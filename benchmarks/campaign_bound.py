@@ -10,7 +10,7 @@ within 3 m with probability 1 - exp(-9 / b^2) (a circular Gaussian error), which
 when b > 3 / sqrt(ln 20) = 1.73 m: such a run cannot be expected within 3 m at 95% on any path
 found. Prints, per checkpoint, how many runs are beyond, and each strategy's share within 3 m on
 the others.
-Run: python benchmarks/campaign_bound.py [--geometries 100] [--runs 4] [--seed 0]
+Run: python benchmarks/campaign_bound.py [--spec FILE] [--geometries 100] [--runs 4] [--seed 0]
          [--strategies analytic,band,orbit,plan] [--workers 2]      (~5 min on 2 cores)
 """
 
@@ -20,6 +20,7 @@ import argparse
 import math
 import os
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -37,9 +38,9 @@ WITHIN_M = 3.0
 BEYOND_M = WITHIN_M / math.sqrt(math.log(20.0))  # RMSE above which P(error < 3 m) < 95%
 
 
-def one(task: tuple[str, int, int, int]) -> tuple[str, int, int, list[float], list[float]]:
-    strategy, seed, g, r = task
-    spec = load_campaign_spec(config_file("campaigns", "multicopter.yaml"))
+def one(task: tuple[str, str, int, int, int]) -> tuple[str, int, int, list[float], list[float]]:
+    spec_path, strategy, seed, g, r = task
+    spec = load_campaign_spec(Path(spec_path))
     scenario = geometry_scenario(spec, draw_geometry(spec, seed, g))
     rec = run_closed_loop(scenario, strategy, world_seed(seed, g, r))
     bound = pcrlb_m(rec)
@@ -49,6 +50,7 @@ def one(task: tuple[str, int, int, int]) -> tuple[str, int, int, list[float], li
 
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--spec", default=str(config_file("campaigns", "multicopter.yaml")))
     ap.add_argument("--geometries", type=int, default=100)
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
@@ -56,14 +58,15 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     a = ap.parse_args()
     strategies = a.strategies.split(",")
-    tasks = [(s, a.seed, g, r) for g in range(a.geometries) for r in range(a.runs) for s in strategies]
+    tasks = [(a.spec, s, a.seed, g, r)
+             for g in range(a.geometries) for r in range(a.runs) for s in strategies]
     with ProcessPoolExecutor(a.workers) as ex:
         out = list(ex.map(one, tasks, chunksize=4))
     err = {(s, g, r): e for s, g, r, e, _ in out}
     bound = {(s, g, r): b for s, g, r, _, b in out}
     keys = [(g, r) for g in range(a.geometries) for r in range(a.runs)]
     n = len(keys)
-    print(f"multicopter.yaml, {a.geometries} geometries x {a.runs} runs, seed {a.seed}; beyond = the "
+    print(f"{Path(a.spec).name}, {a.geometries} geometries x {a.runs} runs, seed {a.seed}; beyond = the "
           f"smallest PCRLB over the paths of {', '.join(strategies)} above {BEYOND_M:.2f} m")
     for i, t in enumerate(CHECKPOINTS):
         best = {k: min(bound[(s, *k)][i] for s in strategies) for k in keys}

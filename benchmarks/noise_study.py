@@ -38,8 +38,8 @@ def main() -> None:
     paper = load_scenario(SCENARIOS / "paper.yaml")
     print(f"paper.yaml, {a.strategy}, {a.runs} runs, seed {a.seed}; told sigma_r {TOLD_M:g} m")
     print("| true sigma | RMSE 10 s / 20 s told 1 m | truthful | ratio 10 s / 20 s | runs ending > 5 m "
-          "| restarts (truthful) |")
-    print("|---|--:|--:|--:|--:|--:|")
+          "| restarts (truthful) | runs restarted beyond the truthful |")
+    print("|---|--:|--:|--:|--:|--:|--:|")
     for truth in (0.5, 2.0, 3.0):
         told = flown(paper, truth, TOLD_M, a.strategy, a.runs, a.seed)
         ref = flown(paper, truth, truth, a.strategy, a.runs, a.seed)
@@ -48,8 +48,8 @@ def main() -> None:
         end = int(np.sum(told.error_m[:, -1] > 5.0))
         extra = int(np.sum(np.asarray(told.reinitialisations) > np.asarray(ref.reinitialisations)))
         print(f"| {truth:g} m | {r10:.3f} / {r20:.3f} | {t10:.3f} / {t20:.3f} | {r10 / t10:.2f} / "
-              f"{r20 / t20:.2f} | {end} | {sum(told.reinitialisations)} ({sum(ref.reinitialisations)}); "
-              f"runs restarted beyond the truthful: {extra} |", flush=True)
+              f"{r20 / t20:.2f} | {end} | {sum(told.reinitialisations)} ({sum(ref.reinitialisations)}) | "
+              f"{extra} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ SCENARIO = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "slow-
 @pytest.mark.parametrize(("run", "restarted_by", "geometry"),
                          [(37, 8.0, "horizontal"), (65, None, "horizontal"), (37, None, "slant"),
                           (65, None, "slant")])
-def test_crossing_divergent_starts_recover_and_are_never_confidently_wrong(
+def test_crossing_divergent_starts_are_restarted_or_uncertain_never_confidently_wrong(
         run: int, restarted_by: float | None, geometry: str) -> None:
     """In the plane (where these runs were found), the monitor restarts run 37 at 7.4 s (7.2 s before
     it allowed for the learned noise's own uncertainty, noise.py (N5)); it was 2 m off at 16 s before

@@ -84,6 +84,11 @@ CAP = 10.0
 _WINSOR_MEAN_SQUARE = 0.9776  # E[min(X^2, 2.5^2)], X standard normal
 
 
+def _upper_bound_factor(n: int) -> float:
+    """(N5)'s 1 + 2 sqrt(3 / n): a variance from n triplets at its upper 2-sigma bound, over itself."""
+    return 1.0 + 2.0 * math.sqrt(3.0 / n)
+
+
 class RangeNoiseEstimator:
     """The learned scale on the nominal range sigma ((N4) over sigma_0; 1 before any triplet).
 
@@ -144,7 +149,7 @@ class RangeNoiseEstimator:
                 n0 = PRIOR_WEIGHT_UP
             else:
                 n0 = PRIOR_WEIGHT_DOWN
-                sd2 = min(1.0, sd2 * (1.0 + 2.0 * math.sqrt(3.0 / n)))  # (N4'): its upper bound (N5)
+                sd2 = min(1.0, sd2 * _upper_bound_factor(n))  # (N4'): its upper bound (N5)
             lo, hi = MESSAGE_SCALE_BOUNDS if self._message_sigma else SCALE_BOUNDS
             self._scale = min(max(math.sqrt((n0 + n * sd2) / (n0 + n)), lo), hi)  # (N4), bounded
 
@@ -160,4 +165,4 @@ class RangeNoiseEstimator:
         consistency monitor judges a filter's NIS against this, not the point estimate: a scale
         that happens to read low (1.44 from 49 triplets where the truth is 2, paper.yaml with 2x
         the noise, 1 run in 200) inflates every NIS and must not restart a good track."""
-        return self._scale**2 * (1.0 + 2.0 * math.sqrt(3.0 / max(len(self._ratios), 3)))  # (N5)
+        return self._scale**2 * _upper_bound_factor(max(len(self._ratios), 3))  # (N5)
