@@ -8,8 +8,11 @@ processes (SIGTERM, then SIGKILL) and pytest-timeout bounds each test.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import math
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +23,10 @@ from pymavlink import mavutil
 
 from rangeloc_mav.config import AppConfig, ConfigError, from_mapping
 from rangeloc_mav.evaluation import demo
+from rangeloc_mav.mavlink import mavsdk_link
 from rangeloc_mav.mavlink import messages as mm
+from rangeloc_mav.mavlink.codec import MavCodec
+from rangeloc_mav.mavlink.mavsdk_link import MavsdkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
 from tests.timing import ExitTiming, recording_stop_process
 
@@ -82,6 +88,54 @@ def test_demo_has_backend_flag() -> None:
     assert p.parse_args(["--backend", "mavsdk"]).backend == "mavsdk"
     with pytest.raises(SystemExit):
         p.parse_args(["--backend", "grpc"])
+
+
+# --- shutdown -----------------------------------------------------------------------------------
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize(("wait_s", "expected"), [
+    (3.0, ["call returned", "destroy", "closed"]),  # the call ends within the wait: then destroy
+    (0.05, ["closed", "call returned"]),  # it outlives the wait: MAVSDK is not destroyed under it
+])
+def test_close_waits_for_the_mavsdk_call_in_flight(wait_s: float, expected: list[str],
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Destroying MAVSDK while one of its blocking calls ran crashed the service at SIGTERM (exit
+    -11, 1 MAVSDK flight in 200 of scripts/repeat_e2e.py: the shutdown STATUSTEXT was still inside
+    send_message). close() waits for the call in flight, then destroys; a call that outlives the
+    wait leaves MAVSDK to the exit instead. The real MAVSDK, a stand-in call for the slow one."""
+
+    monkeypatch.setattr(mavsdk_link, "CLOSE_WAIT_S", wait_s)
+
+    async def go() -> list[str]:
+        link = MavsdkLink("udpin:127.0.0.1:0", MavCodec(1, 191), lambda *_: None)
+        await link.open()
+        events: list[str] = []
+        sdk = link._sdk
+        assert sdk is not None
+        real_destroy = sdk.destroy
+
+        def destroy() -> None:
+            events.append("destroy")
+            real_destroy()
+
+        sdk.destroy = destroy  # type: ignore[method-assign]
+        started = threading.Event()
+
+        def slow_call() -> None:
+            started.set()
+            time.sleep(0.3)
+            events.append("call returned")
+
+        call = asyncio.ensure_future(link._blocking(slow_call))
+        assert await asyncio.to_thread(started.wait, 5.0)
+        link.close()  # as the service's shutdown: the worker task cancelled, the thread still in the call
+        events.append("closed")
+        await asyncio.sleep(0.5)  # the slow call has returned by now
+        call.cancel()
+        return events
+
+    assert asyncio.run(go()) == expected
 
 
 # --- flights ------------------------------------------------------------------------------------

@@ -33,6 +33,13 @@ vehicle's own offboard-loss failsafe (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT)
 mode command is sent, and `resume_after_failsafe` means the same for both backends. close()
 destroys MAVSDK, which ends its stream for good.
 
+MAVSDK's blocking calls (commands, messages, offboard.start) run on one worker thread of our own,
+not through the plugins' async wrappers (which use the loop's default executor): cancelling an
+awaited call does not stop its thread, and destroying MAVSDK under a call still inside it
+crashed the process (SIGSEGV at SIGTERM, 1 MAVSDK flight in 200 of scripts/repeat_e2e.py: a
+STATUSTEXT was still being sent). close() waits up to CLOSE_WAIT_S for the call in flight and,
+if it is still running, leaves MAVSDK to the interpreter's exit (which joins the thread first).
+
 Errors (OffboardError, ActionError, MavlinkDirectError, timeouts, no system yet) are logged and
 counted in `stats.mavsdk_errors`, never raised into the service and never retried here: the
 supervisor decides again from what the vehicle's heartbeats say.
@@ -41,6 +48,7 @@ supervisor decides again from what the vehicle's heartbeats say.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import json
 import logging
@@ -69,6 +77,7 @@ log = logging.getLogger("rangeloc_mav.mavsdk")
 
 COMMAND_TIMEOUT_S = 5.0  # wall clock; MAVSDK gives up on an unanswered command after about 2 s itself
 COMMAND_QUEUE = 32  # commands waiting for the worker; more are dropped and counted
+CLOSE_WAIT_S = 3.0  # wall clock close() waits for a MAVSDK call in flight (an unanswered command's retries)
 
 
 @dataclass
@@ -123,6 +132,9 @@ class MavsdkLink(MavlinkLink):
         self._commands: asyncio.Queue[tuple[str, Callable[[], Awaitable[Any]]]] = asyncio.Queue(COMMAND_QUEUE)
         self._tasks: list[asyncio.Task[None]] = []
         self._found = asyncio.Event()  # MAVSDK has found the autopilot, the plugins exist
+        # MAVSDK's blocking calls, one at a time, on a thread close() can wait for (module doc)
+        self._calls = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-call")
+        self._in_flight: concurrent.futures.Future[Any] | None = None
         # what the vehicle's heartbeats say (decoded here too: the stop rule needs it)
         self._flavour: str | None = None
         self._mode_ours = False
@@ -156,12 +168,28 @@ class MavsdkLink(MavlinkLink):
         self._closed = True
         for task in self._tasks:
             task.cancel()
+        self._calls.shutdown(wait=False, cancel_futures=True)
+        call = self._in_flight
+        if call is not None and not call.done():
+            concurrent.futures.wait([call], timeout=CLOSE_WAIT_S)
         if self._sdk is not None:
-            # Destroying MAVSDK ends its setpoint re-sending; no mode command on the way out.
-            with contextlib.suppress(Exception):
-                self._sdk.destroy()
+            if call is not None and not call.done():
+                # destroying MAVSDK under it would crash the process; our gate (_closed) already
+                # keeps every frame MAVSDK hands us from leaving
+                log.warning("a MAVSDK call is still running after %.0f s: MAVSDK is left to the exit",
+                            CLOSE_WAIT_S)
+            else:
+                # Destroying MAVSDK ends its setpoint re-sending; no mode command on the way out.
+                with contextlib.suppress(Exception):
+                    self._sdk.destroy()
             self._sdk = None
         super().close()
+
+    async def _blocking(self, fn: Callable[[], Any]) -> Any:
+        """Run one of MAVSDK's blocking plugin calls on our call thread (module doc)."""
+        call = self._calls.submit(fn)
+        self._in_flight = call
+        return await asyncio.wrap_future(call)
 
     async def _discover(self) -> None:
         assert self._sdk is not None
@@ -291,24 +319,30 @@ class MavsdkLink(MavlinkLink):
 
     async def _start_offboard(self) -> None:
         assert self._offboard is not None
+        plugin = self._offboard._plugin
         if not self._mavsdk_streaming:  # MAVSDK refuses start() without a setpoint: a hold one
-            await self._offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, self._yaw_deg))
+            hold = VelocityNedYaw(0.0, 0.0, 0.0, self._yaw_deg)
+            await self._blocking(lambda: plugin.set_velocity_ned(hold))
             self._mavsdk_streaming, self._last_setpoint = True, time.monotonic()
-        await self._offboard.start()
+        await self._blocking(plugin.start)
 
     async def _arm(self, arm: bool) -> None:
         assert self._action is not None
-        await (self._action.arm() if arm else self._action.disarm())
+        plugin = self._action._plugin
+        await self._blocking(plugin.arm if arm else plugin.disarm)
 
     async def _takeoff(self, param7: float) -> None:
         assert self._action is not None
+        plugin = self._action._plugin
         if self._flavour == "ardupilot" and math.isfinite(param7) and param7 > 0:
-            await self._action.set_takeoff_altitude(param7)  # ArduPilot: above home, as our encoder
-        await self._action.takeoff()
+            # ArduPilot: above home, as our encoder
+            await self._blocking(lambda: plugin.set_takeoff_altitude(param7))
+        await self._blocking(plugin.takeoff)
 
     async def _direct_command(self, msg: Any) -> None:
         assert self._direct is not None
-        ack = await self._direct.send_command(self._direct_message(msg))
+        plugin, command = self._direct._plugin, self._direct_message(msg)
+        ack = await self._blocking(lambda: plugin.send_command(command))
         result = json.loads(ack.fields_json or "{}").get("result")
         if result not in (None, mavlink2.MAV_RESULT_ACCEPTED):
             self._stats.mavsdk_errors[f"command {int(msg.command)}: result {result}"] += 1
@@ -316,7 +350,8 @@ class MavsdkLink(MavlinkLink):
 
     async def _direct_send(self, msg: Any) -> None:
         assert self._direct is not None
-        await self._direct.send_message(self._direct_message(msg))
+        plugin, message = self._direct._plugin, self._direct_message(msg)
+        await self._blocking(lambda: plugin.send_message(message))
 
     def _direct_message(self, msg: Any) -> MavlinkMessage:
         fields = {}
