@@ -134,7 +134,7 @@ class MavsdkLink(MavlinkLink):
         self._found = asyncio.Event()  # MAVSDK has found the autopilot, the plugins exist
         # MAVSDK's blocking calls, one at a time, on a thread close() can wait for (module doc)
         self._calls = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-call")
-        self._in_flight: concurrent.futures.Future[Any] | None = None
+        self._in_flight: set[concurrent.futures.Future[Any]] = set()  # submitted, not yet done
         # what the vehicle's heartbeats say (decoded here too: the stop rule needs it)
         self._flavour: str | None = None
         self._mode_ours = False
@@ -168,12 +168,13 @@ class MavsdkLink(MavlinkLink):
         self._closed = True
         for task in self._tasks:
             task.cancel()
-        self._calls.shutdown(wait=False, cancel_futures=True)
-        call = self._in_flight
-        if call is not None and not call.done():
-            concurrent.futures.wait([call], timeout=CLOSE_WAIT_S)
+        self._calls.shutdown(wait=False, cancel_futures=True)  # the queued ones never start
+        # the running one (a call that timed out may still be in MAVSDK, the next behind it)
+        running = [c for c in list(self._in_flight) if not c.done()]
+        if running:
+            concurrent.futures.wait(running, timeout=CLOSE_WAIT_S)
         if self._sdk is not None:
-            if call is not None and not call.done():
+            if not all(c.done() for c in running):
                 # destroying MAVSDK under it would crash the process; our gate (_closed) already
                 # keeps every frame MAVSDK hands us from leaving
                 log.warning("a MAVSDK call is still running after %.0f s: MAVSDK is left to the exit",
@@ -188,7 +189,8 @@ class MavsdkLink(MavlinkLink):
     async def _blocking(self, fn: Callable[[], Any]) -> Any:
         """Run one of MAVSDK's blocking plugin calls on our call thread (module doc)."""
         call = self._calls.submit(fn)
-        self._in_flight = call
+        self._in_flight.add(call)
+        call.add_done_callback(self._in_flight.discard)
         return await asyncio.wrap_future(call)
 
     async def _discover(self) -> None:
