@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "config" / "scenarios" / "ring-start.yaml"  # the real geometry: 15 m up, slant ranges
 SPEEDUP = 8.0
 ERROR_BOUND_M = 3.0  # final estimate vs truth after 30 s: issue 15's demo bound (100 pymavlink flights of
-# scripts/repeat_e2e.py, both flavours: median 0.4 m, worst 0.82 m)
+# scripts/repeat_e2e.py, both flavours, this stop: medians 0.4-0.5 m, worst 1.02 m)
 TURN_RATE = 1.0  # rad/s, the paper scenario's limit (the demo takes the scenario's guidance limits)
 
 
