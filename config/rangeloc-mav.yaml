@@ -27,7 +27,8 @@ identity:
   component_id: 191              # MAV_COMP_ID_ONBOARD_COMPUTER
 
 guidance:
-  strategy: analytic             # the paper's globally optimal one-step heading
+  strategy: plan                 # separate the ring's hypotheses, then band (docs/guidance.md);
+                                 # analytic = the paper's one-step law
   speed: 8.0                     # m/s
   max_turn_rate: 0.5             # rad/s, the heading never changes faster
   setpoint_rate: 10.0            # Hz (>= 5; PX4 needs > 2 to stay in OFFBOARD)

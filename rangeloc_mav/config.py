@@ -289,7 +289,7 @@ StrategyName = Literal["analytic", "band", "plan", "pso", "orbit", "straight"]
 class GuidanceConfig:
     """Which heading law flies and its limits."""
 
-    strategy: StrategyName = "analytic"  # analytic: the paper's law; band: docs/band.md; others: baselines
+    strategy: StrategyName = "plan"  # plan: docs/guidance.md; analytic: the paper's law; band: docs/band.md
     speed: float = 8.0  # m/s, commanded ground speed (the law wants V_max, Lemma 2)
     max_turn_rate: float = 0.5  # rad/s
     period: float = 0.1  # s, nominal guidance period: target_step = v_target * period

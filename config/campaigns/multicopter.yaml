@@ -1,7 +1,7 @@
 # multicopter.yaml: a small multicopter (6-12 m/s, 0.4-0.8 rad/s, 10-30 m up) with a UWB/radio
 # ranging module (slant ranges), looking for a target 30-120 m away in any direction, parked or
 # walking/driving slowly (up to 3 m/s), with no prior: the estimator starts from the first range.
-#   rangeloc-mav campaign --spec config/campaigns/multicopter.yaml --strategies analytic,band,orbit
+#   rangeloc-mav campaign --spec config/campaigns/multicopter.yaml --strategies analytic,band,orbit,plan
 # Every key, what is drawn and how: docs/campaign.md. A number instead of [low, high] fixes a value.
 description: small multicopter, radio ranging, target 30-120 m away, parked or up to 3 m/s
 duration: 60          # s per run
@@ -10,7 +10,7 @@ start: ring           # the estimator's start (estimator.init.mode): ring = no p
 geometries: 50        # --geometries
 runs: 4               # --runs: per geometry and strategy, the same seeds for every strategy
 seed: 0               # --seed
-strategies: [analytic, band]   # --strategies
+strategies: [analytic, band, plan]   # --strategies
 vehicle:
   speed: [6, 12]          # m/s: initial = maximum = the guidance's commanded speed
   max_turn_rate: [0.4, 0.8]   # rad/s: the vehicle's limit and guidance.max_turn_rate

@@ -15,4 +15,4 @@ estimator:
   q: 0.001
   sigma_r: 1.0
   init: {mode: prior, position_sigma: 10.0, velocity_sigma: 2.0}
-guidance: {speed: 20, max_turn_rate: 1.0, period: 0.1}
+guidance: {strategy: analytic, speed: 20, max_turn_rate: 1.0, period: 0.1}

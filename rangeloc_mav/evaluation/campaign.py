@@ -170,7 +170,7 @@ class CampaignSpec:
     geometries: int = 50  # default of --geometries
     runs: int = 4  # default of --runs: runs per geometry and strategy
     seed: int = 0  # default of --seed
-    strategies: tuple[str, ...] = ("analytic", "band")  # default of --strategies
+    strategies: tuple[str, ...] = ("analytic", "band", "plan")  # default of --strategies
     vehicle: VehicleRanges = field(default_factory=VehicleRanges)
     target: TargetRanges = field(default_factory=TargetRanges)
     sensor: SensorRanges = field(default_factory=SensorRanges)

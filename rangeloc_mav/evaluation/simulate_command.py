@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--strategy", default=None, metavar="NAME",
                         help=f"heading strategy ({', '.join(available_strategies())}); "
-                             "default: the scenario's guidance.strategy, else analytic")
+                             "default: the scenario's guidance.strategy, else plan")
 
 
 def summary(res: MonteCarloResult) -> str:
@@ -35,7 +35,7 @@ def summary(res: MonteCarloResult) -> str:
 def run(args: argparse.Namespace) -> int:
     try:
         scenario = load(args)
-        strategy = args.strategy or scenario.guidance.get("strategy") or "analytic"
+        strategy = args.strategy or scenario.guidance.get("strategy") or "plan"
         if strategy not in available_strategies():
             raise UserError(f"--strategy {strategy}: unknown or unavailable "
                             f"(available: {', '.join(available_strategies())})")

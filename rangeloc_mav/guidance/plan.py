@@ -17,7 +17,10 @@ ranges, its first-order stand-in):
     (P4) primitives that bring the observer within CLEARANCE_M (3-D) of any hypothesis that still
          has weight are excluded: it may be the target
 and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
-the mixture (or there is no bank: a prior start, a collapsed bank), it is `band` (docs/band.md).
+the mixture, or the hypotheses' weighted spread of positions,
+    spread = sqrt(sum_i w_i |p_i - p_mean|^2),
+falls below SPREAD_HANDOVER_M (or there is no bank: a prior start, a collapsed bank), it is `band`
+(docs/band.md).
 Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses.
 """
 
@@ -38,6 +41,12 @@ HORIZON_S = 3.0
 SAMPLES = 12  # predicted ranges per primitive (every 0.25 s: 2-3 m apart, for the clearance)
 # the mixture counts as resolved (hand over to band) when one hypothesis holds this much weight
 DOMINANT_WEIGHT = 0.9
+# ... or when the hypotheses left lie this close together: what still separates them is metres, and
+# `band` keeps the range that resolves them, where planning on keeps flying what separates them and
+# lets the range grow (the multicopter campaign, 100 x 4 runs, seeds 0 and 1, runs above 10 m after
+# 30 s: without 2 + 5, with 7 m 0 + 2; within 3 m at 20 s 93.0% -> 94.3%; on seed 0, 3 / 5 / 10 m gave
+# 92.3 / 95.3 / 94.0% at 20 s and 1 / 1 / 0 runs above; docs/guidance.md)
+SPREAD_HANDOVER_M = 7.0
 # hypotheses below this weight do not constrain the clearance (the bank prunes at 1e-4)
 CLEARANCE_WEIGHT = 1e-3
 
@@ -58,8 +67,11 @@ class PlanStrategy:
         hyp = p.hypotheses
         if hyp is None or len(hyp.weights) < 2 or float(np.max(hyp.weights)) >= DOMINANT_WEIGHT:
             return self.band(p)
-        self.planned += 1
         w = hyp.weights / hyp.weights.sum()
+        centre = w @ hyp.rel_pos
+        if math.sqrt(float(w @ ((hyp.rel_pos - centre) ** 2).sum(axis=1))) < SPREAD_HANDOVER_M:
+            return self.band(p)
+        self.planned += 1
         rates = np.linspace(-p.max_turn_rate, p.max_turn_rate, TURN_RATES)  # (P1)
         tau = np.arange(1, SAMPLES + 1) * (HORIZON_S / SAMPLES)  # (S,)
         # heading along each primitive, integrated exactly for a constant turn rate
