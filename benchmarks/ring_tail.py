@@ -1,10 +1,11 @@
 """The tails of issue 16's ring-start and paper.yaml goals, printed for one seed (not a test).
 
-1. ring-start.yaml, the scenario's strategy (analytic), 200 runs: the share of runs with an error
-   below 2 m at 15 s and at 30 s (goals >= 98% / >= 99%) and the runs above 10 m at any step after
-   20 s (goal 0), with the runs that miss.
-2. --twin: ring-start.yaml's RMSE / PCRLB at 30 s with slant ranges against its 2-D twin (100 runs;
-   benchmarks/slant_study.py prints it for every scenario at seed 0; goal <= 1.2).
+1. ring-start.yaml, the scenario's strategy (else the default, plan), 200 runs: the share of runs
+   with an error below 2 m at 15 s and at 30 s (goals >= 98% / >= 99%) and the runs above 10 m at
+   any step after 20 s (goal 0), with the runs that miss.
+2. --twin: ring-start.yaml's RMSE / PCRLB at 30 s with slant ranges against its 2-D twin (100 runs,
+   analytic unless the scenario sets a strategy, as issue 15 measured it; benchmarks/slant_study.py
+   prints it for every scenario at seed 0; goal <= 1.2).
 3. --paper: paper.yaml with its prior, band and analytic, 1000 runs, seed 100 (the issue's seed,
    whatever --seed says): the runs above 5 m at any step after 10 s (goal 0).
 Run: python benchmarks/ring_tail.py --seed 3 [--runs 200] [--twin] [--paper]   (~30 s per 200 runs)
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from rangeloc_sim.scenario import Scenario, load_scenario
 
+from rangeloc_mav.config import GuidanceConfig
 from rangeloc_mav.evaluation.closed_loop import MonteCarloResult, run_monte_carlo
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
@@ -34,7 +36,7 @@ def listed(values: np.ndarray, which: np.ndarray) -> str:
 
 
 def ring_figures(s: Scenario, runs: int, seed: int) -> MonteCarloResult:
-    strategy = str(s.guidance.get("strategy", "analytic"))
+    strategy = str(s.guidance.get("strategy", GuidanceConfig().strategy))
     r = run_monte_carlo(s, strategy=strategy, runs=runs, seed=seed)
     e15, e30, late = r.error_m[:, r.index(15.0)], r.error_m[:, r.index(30.0)], worst_after(r, 20.0)
     print(f"{s.name}, {strategy}, {runs} runs, seed {seed}: < 2 m at 15 s {100 * np.mean(e15 < 2):.1f}% "

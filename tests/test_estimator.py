@@ -579,23 +579,25 @@ def test_ring_init_converges_target_anywhere_50_200m() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [3, 0])
-def test_ring_start_error_at_the_instant(seed: int) -> None:
-    """Issue 16 on config/scenarios/ring-start.yaml (no prior, slant ranges from 15 m, analytic),
-    200 runs, the error at the instant: below 2 m at 15 s in >= 98% of runs and at 30 s in >= 99%,
-    and no run above 10 m at any step after 20 s. Measured 100 / 99.5% / 0 (seed 3) and 99.5 / 100% /
-    0 (seed 0); before the velocity split and the converged collapse 97.0 / 97.5% / 1 (30 m) and
-    97.5 / 98.0% / 1 (38 m). benchmarks/ring_tail.py prints these figures."""
+@pytest.mark.parametrize(("strategy", "seed"), [("plan", 3), ("plan", 0), ("analytic", 3)])
+def test_ring_start_error_at_the_instant(strategy: str, seed: int) -> None:
+    """Issue 16 on config/scenarios/ring-start.yaml (no prior, slant ranges from 15 m), flown with
+    the default (`plan`) and with the paper's law, 200 runs, the error at the instant: below 2 m at
+    15 s in >= 98% of runs and at 30 s in >= 99%, and no run above 10 m at any step after 20 s.
+    Measured with plan 100 / 100% / 0 (worst 1.7 m) on seeds 3 and 0; with analytic 100 / 99.5% / 0
+    (seed 3) and 99.5 / 100% / 0 (seed 0); before the velocity split and the converged collapse
+    (analytic) 97.0 / 97.5% / 1 (30 m) and 97.5 / 98.0% / 1 (38 m). benchmarks/ring_tail.py prints
+    these figures."""
     from rangeloc_sim.scenario import load_scenario
 
     from rangeloc_mav.evaluation.closed_loop import run_monte_carlo
     from rangeloc_mav.resources import config_file
 
     sc = load_scenario(config_file("scenarios", "ring-start.yaml"))
-    r = run_monte_carlo(sc, strategy="analytic", runs=200, seed=seed)
+    r = run_monte_carlo(sc, strategy=strategy, runs=200, seed=seed)
     e15, e30 = r.error_m[:, r.index(15.0)], r.error_m[:, r.index(30.0)]
     late = np.nanmax(r.error_m[:, r.time_s > 20.0 + 1e-9], axis=1)
-    print(f"seed {seed}: < 2 m at 15 s {np.mean(e15 < 2):.1%}, at 30 s {np.mean(e30 < 2):.1%}, "
+    print(f"{strategy} seed {seed}: < 2 m at 15 s {np.mean(e15 < 2):.1%}, at 30 s {np.mean(e30 < 2):.1%}, "
           f"runs > 10 m after 20 s {int(np.sum(late > 10))} (worst {np.nanmax(late):.1f} m)")
     assert np.mean(e15 < 2.0) >= 0.98
     assert np.mean(e30 < 2.0) >= 0.99

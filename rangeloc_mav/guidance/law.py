@@ -31,7 +31,10 @@ _ARC_EPS = 1e-12
 # noise; 1e-6 keeps |r_{k+1}| ~ 1e-6 V Ts (J to ~1e-10) while losing <= ~5e-7 of the supremum.
 _DEGENERATE_STEP = 1e-6
 
-Family = Literal["tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open", "plan"]
+# the tlog codes a family as its index here (RL_CMD `family`): append, never reorder
+Family = Literal[
+    "tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open", "plan", "orbit", "pso"
+]
 
 
 def wrap_angle(angle: float) -> float:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rangeloc_mav.config import GuidanceConfig
-from rangeloc_mav.guidance.law import HeadingDecision, decide_heading, information_gain, wrap_angle
+from rangeloc_mav.guidance.law import Family, HeadingDecision, decide_heading, information_gain, wrap_angle
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -57,10 +57,10 @@ def turn_limited(desired: float, prev: float, max_turn_rate: float, dt: float) -
     return wrap_angle(prev + math.copysign(half, delta))
 
 
-def _decision(p: GuidanceProblem, heading: float, family: str, desired: float) -> HeadingDecision:
+def _decision(p: GuidanceProblem, heading: float, family: Family, desired: float) -> HeadingDecision:
     j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
     limited = abs(wrap_angle(desired - heading)) > 1e-12
-    return HeadingDecision(heading, j, family, limited)  # type: ignore[arg-type]
+    return HeadingDecision(heading, j, family, limited)
 
 
 def analytic(p: GuidanceProblem) -> HeadingDecision:

@@ -357,7 +357,7 @@ DECISION_FIELDS = (
     "time_s",          # s, autopilot boot clock of the range that triggered the step
     "heading",         # rad, commanded course (0 = north, clockwise)
     "objective",       # J of the chosen heading
-    "family",          # family code of the law's solution (-1 unknown)
+    "family",          # the decision's family: its index in guidance.law.Family (-1 unknown)
     "turn_limited",    # 1 when the max turn rate clipped the heading
     "det_fim",         # det of the Fisher information after the step
     "range_m",         # the range used by this step, m

@@ -23,6 +23,7 @@ import logging
 import math
 import signal
 import time
+import typing
 from collections import Counter
 from typing import Any, Protocol
 
@@ -30,7 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.config import AppConfig
 from rangeloc_mav.guidance.information import FisherAccumulator
-from rangeloc_mav.guidance.law import wrap_angle
+from rangeloc_mav.guidance.law import Family, wrap_angle
 from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec
@@ -68,7 +69,7 @@ HEARTBEAT_PERIOD_S = 1.0  # our own HEARTBEAT (vehicle clock)
 REQUEST_RETRY_S = 5.0  # re-request rates while no position arrives
 TICK_PERIOD_S = 0.05  # supervisor timeouts are checked this often (vehicle clock)
 STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
-FAMILY_CODES = {"tangent": 0, "orthogonal": 1, "arc_end": 2, "previous": 3}
+FAMILY_CODES = {family: code for code, family in enumerate(typing.get_args(Family))}  # RL_CMD `family`
 # Range rejections that are not about our sensor (another stream on the same component).
 _NOT_OUR_RANGE = frozenset({"other sensor", "wrong system", "wrong component"})
 
