@@ -28,6 +28,7 @@ from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import MavCodec
 from rangeloc_mav.mavlink.mavsdk_link import MavsdkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
+from rangeloc_mav.service.app import FAMILY_CODES
 from tests.timing import ExitTiming, recording_stop_process
 
 REPO = Path(__file__).resolve().parents[1]
@@ -151,6 +152,9 @@ def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) ->
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
     assert "tracking" in r["states"]
     assert r["ranges_accepted"] > 100
+    # it flew the default, `plan` while the ring's hypotheses are apart and then band (RL_CMD family)
+    families = {d.family for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg))}
+    assert FAMILY_CODES["plan"] in families and -1 not in families, families
     assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
     s = summary(r)
     link = s["links"]["autopilot"]

@@ -20,7 +20,9 @@ import yaml
 from pymavlink import mavutil
 
 from rangeloc_mav.evaluation import demo
+from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_SENT, read_tlog
+from rangeloc_mav.service.app import FAMILY_CODES
 from tests.timing import ExitTiming, recording_stop_process
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(90)]
@@ -83,6 +85,9 @@ def test_target_localised_and_turn_limit_holds(
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
     assert "tracking" in r["states"]
     assert r["ranges_accepted"] > 100
+    # it flew the default, `plan` while the ring's hypotheses are apart and then band (RL_CMD family)
+    families = {d.family for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg))}
+    assert FAMILY_CODES["plan"] in families and -1 not in families, families
     # the turn limit in the commanded headings (RL_CMD records, vehicle time), float32 slack
     assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
     # and in the setpoints' yaw: no step above max_turn_rate x period between consecutive setpoints
