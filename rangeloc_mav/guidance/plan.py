@@ -16,6 +16,10 @@ ranges, its first-order stand-in):
          over steady information)
     (P4) primitives that bring the observer within CLEARANCE_M (3-D) of any hypothesis that still
          has weight are excluded: it may be the target
+    (P5) while the mixture's mean range is beyond `range_max`, each primitive also scores
+         CLOSING_WEIGHT x (mean range now - mean range at the horizon's end) / (V x HORIZON_S):
+         far away, every primitive separates a wide ring about equally, and (P3) alone flies the
+         one that separates best while the range grows
 and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
 the mixture, or the hypotheses' weighted spread of positions,
     spread = sqrt(sum_i w_i |p_i - p_mean|^2),
@@ -47,6 +51,13 @@ DOMINANT_WEIGHT = 0.9
 # 30 s: without 2 + 5, with 7 m 0 + 2; within 3 m at 20 s 93.0% -> 94.3%; on seed 0, 3 / 5 / 10 m gave
 # 92.3 / 95.3 / 94.0% at 20 s and 1 / 1 / 0 runs above; docs/guidance.md)
 SPREAD_HANDOVER_M = 7.0
+# (P5) in units of (P3)'s samples: 4 of 12 for flying straight at the mixture. Measured on the
+# multicopter campaign (100 x 4 runs; tuned on seeds 0 and 1, then seeds 2 and 3 fresh): within 3 m
+# at 20 s 94.3% -> 98.0 / 96.0 / 96.5 / 99.0% and at 30 s 98.3% -> 99.75 / 99.0 / 98.5 / 99.0%, runs
+# above 10 m after 30 s 2 of 800 -> 0 / 0 / 1 / 1 of 400; at 10 s 67.9% -> 63.5-68%. Weights 1, 2, 3
+# and 6 on seeds 0 and 1: 20 s 96.3 / 97.1 / 97.6 / 97.1%, 30 s 99.0 / 98.9 / 99.1 / 99.6%, runs
+# above 10 m 2 / 2 / 0 / 0 (docs/guidance.md)
+CLOSING_WEIGHT = 4.0
 # hypotheses below this weight do not constrain the clearance (the bank prunes at 1e-4)
 CLEARANCE_WEIGHT = 1e-3
 
@@ -91,6 +102,9 @@ class PlanStrategy:
         var = np.einsum("n,rns->rs", w, (r - mean[:, None, :]) ** 2)
         s2 = hyp.range_sigma**2
         score = (var / (var + s2)).sum(axis=1)  # (P3)
+        r_now = float(w @ np.sqrt((hyp.rel_pos**2).sum(axis=1) + hyp.height * hyp.height))
+        if r_now > self.band.range_max and p.speed > 0:  # (P5)
+            score = score + CLOSING_WEIGHT * (r_now - mean[:, -1]) / (p.speed * HORIZON_S)
         live = w >= CLEARANCE_WEIGHT
         if live.any():
             too_close = (r[:, live, :] < self.clearance_m).any(axis=(1, 2))  # (P4)
