@@ -64,3 +64,25 @@ def test_closed_loop_ring_start_plans_then_bands_within_the_turn_limit() -> None
     assert "plan" in families[:50] and "plan" not in families[-50:]  # planned at the start, not at the end
     assert np.max(np.abs(rec.turn_rate)) <= 1.0 + 1e-9
     assert rec.error_m[-1] < 3.0
+
+
+def test_hypotheses_within_metres_of_each_other_are_left_to_band() -> None:
+    """No hypothesis dominates, but two lying 4 m apart (weighted spread 2 m, under
+    SPREAD_HANDOVER_M) are resolved by the range band keeps: it is band; 20 m apart it plans."""
+    near = Hypotheses(np.array([[-30.0, -2.0], [-30.0, 2.0]]), np.zeros((2, 2)), np.array([0.5, 0.5]))
+    plan = PlanStrategy(CFG)
+    assert plan(_problem(near)) == BandStrategy(CFG)(_problem(near)) and plan.planned == 0
+    apart = Hypotheses(np.array([[-30.0, -10.0], [-30.0, 10.0]]), np.zeros((2, 2)), np.array([0.5, 0.5]))
+    assert plan(_problem(apart)).family == "plan" and plan.planned == 1
+
+
+def test_a_far_arc_of_hypotheses_is_closed_on_not_flown_along() -> None:
+    """(P5): an arc of hypotheses 100 m east (beyond range_max, 40 m), +-60 degrees wide, the observer
+    heading north. Every primitive separates so wide an arc about equally; the closing term turns it
+    towards them (east: a positive turn rate in NED), at the limit, and the range it flies closes."""
+    bearings = np.radians(np.linspace(30.0, 150.0, 9))  # from north, east = 90
+    rel = -100.0 * np.column_stack([np.cos(bearings), np.sin(bearings)])  # observer - hypothesis
+    hyp = Hypotheses(rel, np.zeros((9, 2)), np.full(9, 1 / 9), height=20.0)
+    d = PlanStrategy(CFG)(_problem(hyp))
+    assert d.family == "plan"
+    assert wrap_angle(d.heading) == pytest.approx(0.5 * 0.1)  # the hardest right turn, towards them
