@@ -8,7 +8,8 @@
    prints it for every scenario at seed 0; goal <= 1.2).
 3. --paper: paper.yaml with its prior, band and analytic, 1000 runs, seed 100 (the issue's seed,
    whatever --seed says): the runs above 5 m at any step after 10 s (goal 0).
-Run: python benchmarks/ring_tail.py --seed 3 [--runs 200] [--twin] [--paper]   (~30 s per 200 runs)
+Run: python benchmarks/ring_tail.py --seed 3 [--runs 200] [--strategy S] [--twin] [--paper]
+     (~30 s per 200 runs)
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ def listed(values: np.ndarray, which: np.ndarray) -> str:
     return ", ".join(f"{int(i)}: {float(values[i]):.1f} m" for i in np.flatnonzero(which)) or "none"
 
 
-def ring_figures(s: Scenario, runs: int, seed: int) -> MonteCarloResult:
-    strategy = str(s.guidance.get("strategy", GuidanceConfig().strategy))
+def ring_figures(s: Scenario, runs: int, seed: int, strategy: str | None = None) -> MonteCarloResult:
+    strategy = strategy or str(s.guidance.get("strategy", GuidanceConfig().strategy))
     r = run_monte_carlo(s, strategy=strategy, runs=runs, seed=seed)
     e15, e30, late = r.error_m[:, r.index(15.0)], r.error_m[:, r.index(30.0)], worst_after(r, 20.0)
     print(f"{s.name}, {strategy}, {runs} runs, seed {seed}: < 2 m at 15 s {100 * np.mean(e15 < 2):.1f}% "
@@ -77,11 +78,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--strategy", default=None, help="for 1. (default: the scenario's, else plan)")
     ap.add_argument("--twin", action="store_true", help="the slant / 2-D twin ratio too (100 runs)")
     ap.add_argument("--paper", action="store_true", help="paper.yaml, band + analytic (1000 runs, seed 100)")
     a = ap.parse_args()
     ring = load_scenario(SCENARIOS / "ring-start.yaml")
-    ring_figures(ring, a.runs, a.seed)
+    ring_figures(ring, a.runs, a.seed, a.strategy)
     if a.twin:
         twin_ratio(ring, a.seed)
     if a.paper:

@@ -584,9 +584,9 @@ def test_ring_start_error_at_the_instant(strategy: str, seed: int) -> None:
     """Issue 16 on config/scenarios/ring-start.yaml (no prior, slant ranges from 15 m), flown with
     the default (`plan`) and with the paper's law, 200 runs, the error at the instant: below 2 m at
     15 s in >= 98% of runs and at 30 s in >= 99%, and no run above 10 m at any step after 20 s.
-    Measured with plan 100 / 100% / 0 (worst 1.7 / 1.6 m) on seeds 3 and 0; with analytic 100 / 99.5% / 0
-    (seed 3) and 99.5 / 100% / 0 (seed 0); before the velocity split and the converged collapse
-    (analytic) 97.0 / 97.5% / 1 (30 m) and 97.5 / 98.0% / 1 (38 m). benchmarks/ring_tail.py prints
+    Measured with plan 100 / 100% / 0 (worst 1.7 / 1.6 m) on seeds 3 and 0; with analytic 100 / 99.0% / 0
+    on seed 3 (seed 0, not flown here: 99.5 / 100% / 0); before the velocity split and the converged
+    collapse (analytic) 97.0 / 97.5% / 1 (30 m) and 97.5 / 98.0% / 1 (38 m). benchmarks/ring_tail.py prints
     these figures."""
     from rangeloc_sim.scenario import load_scenario
 

@@ -378,3 +378,12 @@ def test_random_bytes_through_codec_and_filter(datagrams: list[bytes]) -> None:
         for msg in codec.decode(d):
             f.classify(msg)
     assert codec.stats.datagrams == len(datagrams)
+
+
+def test_decision_family_codes_are_stable() -> None:
+    """RL_CMD's `family` is the index in guidance.law.Family: the tlogs already written keep their
+    meaning (the first four codes predate the others), and every family a strategy returns has one."""
+    from rangeloc_mav.service.app import FAMILY_CODES
+
+    assert [FAMILY_CODES[f] for f in ("tangent", "orthogonal", "arc_end", "previous")] == [0, 1, 2, 3]
+    assert [FAMILY_CODES[f] for f in ("band_close", "band_open", "plan", "orbit", "pso")] == [4, 5, 6, 7, 8]

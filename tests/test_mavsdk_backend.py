@@ -154,7 +154,7 @@ def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) ->
     assert r["ranges_accepted"] > 100
     # it flew the default, `plan` while the ring's hypotheses are apart and then band (RL_CMD family)
     families = {d.family for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg))}
-    assert FAMILY_CODES["plan"] in families and -1 not in families, families
+    assert FAMILY_CODES["plan"] in families and families - {FAMILY_CODES["plan"]}, families
     assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
     s = summary(r)
     link = s["links"]["autopilot"]

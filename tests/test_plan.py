@@ -79,7 +79,7 @@ def test_hypotheses_within_metres_of_each_other_are_left_to_band() -> None:
 def test_a_far_arc_of_hypotheses_is_closed_on_not_flown_along() -> None:
     """(P5): an arc of hypotheses 100 m east (beyond range_max, 40 m), +-60 degrees wide, the observer
     heading north. Every primitive separates so wide an arc about equally; the closing term turns it
-    towards them (east: a positive turn rate in NED), at the limit, and the range it flies closes."""
+    towards them (east: a positive turn rate in NED), at the limit."""
     bearings = np.radians(np.linspace(30.0, 150.0, 9))  # from north, east = 90
     rel = -100.0 * np.column_stack([np.cos(bearings), np.sin(bearings)])  # observer - hypothesis
     hyp = Hypotheses(rel, np.zeros((9, 2)), np.full(9, 1 / 9), height=20.0)

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from rangeloc_mav.config import ConfigError
+from rangeloc_mav.config import ConfigError, GuidanceConfig
 from rangeloc_mav.evaluation.cli_common import EXIT_CONFIG, ProgressBar, UserError, add_common_arguments, load
 from rangeloc_mav.evaluation.closed_loop import MonteCarloResult, available_strategies, run_monte_carlo
 
@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--strategy", default=None, metavar="NAME",
                         help=f"heading strategy ({', '.join(available_strategies())}); "
-                             "default: the scenario's guidance.strategy, else plan")
+                             "default: the scenario's guidance.strategy, else the default, plan")
 
 
 def summary(res: MonteCarloResult) -> str:
@@ -35,7 +35,7 @@ def summary(res: MonteCarloResult) -> str:
 def run(args: argparse.Namespace) -> int:
     try:
         scenario = load(args)
-        strategy = args.strategy or scenario.guidance.get("strategy") or "plan"
+        strategy = args.strategy or scenario.guidance.get("strategy") or GuidanceConfig().strategy
         if strategy not in available_strategies():
             raise UserError(f"--strategy {strategy}: unknown or unavailable "
                             f"(available: {', '.join(available_strategies())})")

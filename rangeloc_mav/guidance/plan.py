@@ -14,12 +14,14 @@ ranges, its first-order stand-in):
          a primitive whose ranges tell the hypotheses apart by more than the noise scores ~1 per
          sample, one they all agree on ~0 (the saturation keeps one huge separation from winning
          over steady information)
-    (P4) primitives that bring the observer within CLEARANCE_M (3-D) of any hypothesis that still
+    (P4) primitives that bring the observer within `clearance_m` (3-D) of any hypothesis that still
          has weight are excluded: it may be the target
-    (P5) while the mixture's mean range is beyond `range_max`, each primitive also scores
+    (P5) while the mixture's mean slant range is beyond `range_max`, each primitive also scores
          CLOSING_WEIGHT x (mean range now - mean range at the horizon's end) / (V x HORIZON_S):
          far away, every primitive separates a wide ring about equally, and (P3) alone flies the
-         one that separates best while the range grows
+         one that separates best while the range grows. Slant, as (P2)'s ranges are (band's
+         edges are horizontal): at 30 m up it starts closing 26 m further in, a height above
+         `range_max` keeps it on while planning; both only while planning, never once it is band
 and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
 the mixture, or the hypotheses' weighted spread of positions,
     spread = sqrt(sum_i w_i |p_i - p_mean|^2),

@@ -23,9 +23,8 @@ import logging
 import math
 import signal
 import time
-import typing
 from collections import Counter
-from typing import Any, Protocol
+from typing import Any, Protocol, get_args
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -69,7 +68,7 @@ HEARTBEAT_PERIOD_S = 1.0  # our own HEARTBEAT (vehicle clock)
 REQUEST_RETRY_S = 5.0  # re-request rates while no position arrives
 TICK_PERIOD_S = 0.05  # supervisor timeouts are checked this often (vehicle clock)
 STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
-FAMILY_CODES = {family: code for code, family in enumerate(typing.get_args(Family))}  # RL_CMD `family`
+FAMILY_CODES = {family: code for code, family in enumerate(get_args(Family))}  # RL_CMD `family`
 # Range rejections that are not about our sensor (another stream on the same component).
 _NOT_OUR_RANGE = frozenset({"other sensor", "wrong system", "wrong component"})
 
