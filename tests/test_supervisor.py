@@ -6,6 +6,7 @@ import pytest
 
 from rangeloc_mav.config import EngagementConfig, SafetyConfig
 from rangeloc_mav.service.supervisor import (
+    TRACKING_EXIT_FACTOR,
     TRACKING_HOLD_S,
     ArmCommand,
     EngageCommand,
@@ -26,7 +27,7 @@ def make(policy: str = "wait_for_pilot", **eng: object) -> Supervisor:
 
 def feed(s: Supervisor, t: float, *, mode_ours: bool, flavour: str = "px4", armed: bool = True,
          alt: float = ALT, est: bool = True, converged: bool = False, pos: tuple[float, float] = (0.0, 0.0),
-         heartbeat: bool = True, restarted: bool = False) -> list[object]:
+         heartbeat: bool = True, restarted: bool = False, settled: bool | None = None) -> list[object]:
     """Everything fresh at time t."""
     out: list[object] = []
     if heartbeat:
@@ -34,7 +35,7 @@ def feed(s: Supervisor, t: float, *, mode_ours: bool, flavour: str = "px4", arme
                            mode_name="OFFBOARD" if mode_ours else "POSCTL")
     out += s.position(t, pos[0], pos[1], alt)
     out += s.range_received(t)
-    out += s.estimate(t, valid=est, converged=converged, restarted=restarted)
+    out += s.estimate(t, valid=est, converged=converged, restarted=restarted, settled=settled)
     return out
 
 
@@ -113,6 +114,30 @@ def test_tracking_rides_out_a_brief_loss_of_converged() -> None:
     feed(s, 0.0, mode_ours=True, converged=True)
     feed(s, 0.1, mode_ours=True, est=False)
     assert (s.state, s.stream, s.reason) == (State.INITIALISING, Stream.HOLD, "no estimate yet")
+
+
+def test_tracking_stays_while_the_estimate_is_settled() -> None:
+    """Hysteresis: `tracking` is entered on `converged` (1-sigma < converged_radius) and left only
+    when the estimate is no longer `settled` (1-sigma < TRACKING_EXIT_FACTOR x converged_radius) for
+    TRACKING_HOLD_S, or at once on a restart. A settled estimate does not enter `tracking`."""
+    assert TRACKING_EXIT_FACTOR > 1.0
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=False, settled=True)
+    assert s.state == State.INITIALISING  # settled alone never enters
+    acts = feed(s, 0.5, mode_ours=True, converged=True)
+    assert [c.new for c in changes(acts)] == [State.TRACKING]
+    acts = []
+    for k in range(1, 101):  # 10 s with the 1-sigma between the two thresholds
+        acts += feed(s, 0.5 + 0.1 * k, mode_ours=True, converged=False, settled=True)
+    assert s.state == State.TRACKING and changes(acts) == []
+    # above the exit threshold: out once the hold since the last converged estimate is over (long ago)
+    acts = feed(s, 10.6, mode_ours=True, converged=False, settled=False)
+    assert [(c.new, c.time) for c in changes(acts)] == [(State.INITIALISING, 10.6)]
+    # a restart leaves at once, settled or not
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    feed(s, 0.1, mode_ours=True, converged=False, settled=True, restarted=True)
+    assert s.state == State.INITIALISING
 
 
 def test_engaged_without_estimate_holds_and_climbing_holds() -> None:

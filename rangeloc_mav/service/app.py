@@ -41,6 +41,7 @@ from rangeloc_mav.pose_history import PoseHistory
 from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer
 from rangeloc_mav.service.supervisor import (
     STATE_CODES,
+    TRACKING_EXIT_FACTOR,
     ArmCommand,
     EngageCommand,
     State,
@@ -474,8 +475,10 @@ class Service:
             self._record(mm.estimate_record(est))
         valid = est is not None and est.healthy
         restarted, self._estimator_restarted = up.reinitialised or self._estimator_restarted, False
+        exit_sigma = TRACKING_EXIT_FACTOR * self.config.estimator.converged_radius
+        settled = valid and est.position_sigma_m < exit_sigma
         self._apply(self.supervisor.estimate(now, valid=valid, converged=valid and est.converged,
-                                             restarted=restarted))
+                                             restarted=restarted, settled=settled))
         if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:
             self._record_decision(cmd, velocity, m.range_m, pose)
 

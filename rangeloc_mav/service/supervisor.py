@@ -113,6 +113,13 @@ CLIMB_MARGIN_M = 2.0
 # made the state (and its STATUSTEXT) flap 2-4 times per flight. Both states stream guidance, so this
 # trades at most 1 s of reporting lag for no flapping. A restart or widening leaves at once.
 TRACKING_HOLD_S = 1.0
+# ... and one that is still within this factor of `converged_radius` stays `tracking` (hysteresis:
+# enter below 3 m of position 1-sigma, leave above 4.5 m). Against real firmware (six flights of
+# `plan`, ArduPilot Copter and PX4 SIH SITL, q = 0.05) the 1-sigma hovered at 2.7-3.7 m (median)
+# after it first converged, while the error was 0.2-1.5 m: the state entered `tracking` 18 times in
+# the six flights (1-5 each); with this band 11 times (1-3), the rest the 1-sigma really rising to
+# 4.5-6.5 m (docs/service-behaviour.md).
+TRACKING_EXIT_FACTOR = 1.5
 # A vehicle below this altitude is on the ground (for the takeoff command).
 AIRBORNE_M = 1.0
 
@@ -151,6 +158,7 @@ class Supervisor:
         self._range_time: float | None = None
         self._est_valid = False
         self._est_converged = False
+        self._est_settled = False  # within TRACKING_EXIT_FACTOR of converged: tracking may stay
         self._last_converged: float | None = None  # when the estimate was last converged (TRACKING_HOLD_S)
         self._home = (0.0, 0.0)
         # decisions
@@ -204,10 +212,13 @@ class Supervisor:
         self._range_time = now
         return self._update(now)
 
-    def estimate(self, now: float, *, valid: bool, converged: bool, restarted: bool = False) -> list[Action]:
+    def estimate(self, now: float, *, valid: bool, converged: bool, restarted: bool = False,
+                 settled: bool | None = None) -> list[Action]:
         """After each localiser step: is there an estimate to fly on, has it converged, was the
-        filter restarted (or widened) on this step."""
+        filter restarted (or widened) on this step; `settled`: its position 1-sigma is within
+        TRACKING_EXIT_FACTOR x converged_radius (None: the same as `converged`)."""
         self._est_valid, self._est_converged = valid, valid and converged
+        self._est_settled = valid and not restarted and (converged if settled is None else settled)
         if self._est_converged:
             self._last_converged = now
         elif restarted or not valid:
@@ -325,8 +336,8 @@ class Supervisor:
         if not self._est_valid:
             return State.INITIALISING, Stream.HOLD, "no estimate yet"
         if not self._est_converged and not (
-            self.state == State.TRACKING and self._last_converged is not None
-            and now - self._last_converged < TRACKING_HOLD_S
+            self.state == State.TRACKING and (self._est_settled or (
+                self._last_converged is not None and now - self._last_converged < TRACKING_HOLD_S))
         ):
             return State.INITIALISING, Stream.GUIDANCE, "estimate not converged"
         return State.TRACKING, Stream.GUIDANCE, "estimate converged"
