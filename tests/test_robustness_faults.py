@@ -306,6 +306,7 @@ def test_estimator_divergence_on_nonsense_ranges(tmp_path: Path) -> None:
     assert sent_nonsense[0] >= 50, sent_nonsense  # 3 s at 20 Hz
     assert s["handler_errors"] == 0 and s["setpoints_nonfinite"] == 0
     assert s.get("estimator", {}).get("reinitialisations", 0) >= 1, s
+    assert "WARNING rangeloc_mav.service: estimator restarted (" in svc.log()  # said when it happens
     sps = sent_setpoints(tlog_records(tmp_path))
     assert len(sps) > 30 and all(_setpoint_finite(r.msg) for r in sps)
     got = fake.received_of("SET_POSITION_TARGET_LOCAL_NED")

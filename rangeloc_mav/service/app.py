@@ -406,6 +406,7 @@ class Service:
         if tracker.reinitialisations > self._reinits_seen:
             new = tracker.reinitialisations - self._reinits_seen
             self.reinit_reasons[tracker.last_reinit_reason or "?"] += new
+            log.warning("estimator restarted (%s)", tracker.last_reinit_reason or "?")
             self._reinits_seen = tracker.reinitialisations
             self._last_reinit_reason = tracker.last_reinit_reason
 
@@ -454,7 +455,6 @@ class Service:
             # not from a chain of headings nobody flew.
             self.localiser.last_command = None
         result = self.localiser.step(m, own)
-        self._count_reinits()
         up = result.update
         est = up.estimate
         cmd = result.command
@@ -464,6 +464,7 @@ class Service:
             self.commands_sent["standoff_limited"] += int(cmd.limited is not None)
             self.streamer.set_command(velocity, cmd.yaw)
         # After the setpoint: counters, the FIM and the tlog record are not on the range -> setpoint path.
+        self._count_reinits()
         if up.accepted:
             self.ranges_accepted += 1
             if est is not None:

@@ -117,8 +117,10 @@ TRACKING_HOLD_S = 1.0
 # enter below 3 m of position 1-sigma, leave above 4.5 m). Against real firmware (six flights of
 # `plan`, ArduPilot Copter and PX4 SIH SITL, q = 0.05) the 1-sigma hovered at 2.7-3.7 m (median)
 # after it first converged, while the error was 0.2-1.5 m: the state entered `tracking` 18 times in
-# the six flights (1-5 each); with this band 11 times (1-3), the rest the 1-sigma really rising to
-# 4.5-6.5 m (docs/service-behaviour.md).
+# the six flights (1-5 each); flown again with this band, 10 times (1-3), the rest the 1-sigma really
+# rising above 4.5 m, a restart or the pilot. The price: a falsely converged estimate (a bank
+# collapsed onto a wrong cluster) stays `tracking` while its 1-sigma grows from 3 to 4.5 m (1.5 s
+# on the one such flight, docs/real-firmware.md); the stream is guidance in both states.
 TRACKING_EXIT_FACTOR = 1.5
 # A vehicle below this altitude is on the ground (for the takeoff command).
 AIRBORNE_M = 1.0
