@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,12 @@ class Localiser:
         self.last_command: Command | None = None
         # only `plan` reads the ring bank's hypotheses: the others do not pay for building them
         self._wants_hypotheses = guidance.strategy == "plan"
+        # a strategy that plans ahead (`plan`) makes the next step's choice in refresh(), after the
+        # command has left, and gets it back in that step's problem (planned_turn_rate)
+        self._plan_ahead: Callable[[GuidanceProblem], float | None] | None = getattr(
+            self.strategy, "plan_ahead", None)
+        self._flown: tuple[GuidanceProblem, Command] | None = None  # the last step, for refresh()
+        self._ahead: tuple[Command, float] | None = None  # (the command it follows, the turn rate)
 
     def _height(self, own: OwnState) -> float:
         """The observer's height above the target (m; 0 when the ranges are horizontal)."""
@@ -103,6 +110,7 @@ class Localiser:
         self.tracker.reset()
         self.clearance.reset()
         self.last_command = None
+        self._flown = self._ahead = None
 
     def _kept_command_cleared(self, own: OwnState) -> Command | None:
         """No estimate to fly on: the command being flown (the last one) under the clearance rule
@@ -121,6 +129,7 @@ class Localiser:
         self.clearance.observe(measurement.time_s, measurement.range_m, own.velocity)
         update = self.tracker.process(measurement, own.ned)
         est = update.estimate
+        ahead, self._ahead, self._flown = self._ahead, None, None
         if est is None or not est.healthy:
             return StepResult(update, self._kept_command_cleared(own))
         last = self.last_command
@@ -142,6 +151,8 @@ class Localiser:
             dt=dt,
             max_turn_rate=self.guidance.max_turn_rate,
             hypotheses=self._hypotheses(own, sigma) if self._wants_hypotheses else None,
+            # chosen ahead only for the step right after the command it followed
+            planned_turn_rate=ahead[1] if ahead is not None and last is ahead[0] else None,
         )
         decision = self.strategy(problem)
         heading = wrap_angle(decision.heading)
@@ -158,4 +169,28 @@ class Localiser:
             limited=clear.limited,
         )
         self.last_command = command
+        self._flown = (problem, command)
         return StepResult(update, command)
+
+    def refresh(self) -> None:
+        """Beside the hot path, after the last step's command has left: a strategy that plans ahead
+        chooses the next step's turn rate now, on the problem predicted one period on (the observer
+        along the command, each hypothesis along its own velocity, the estimate along its own).
+        Optional: without it, the strategy chooses within the next step()."""
+        flown, self._flown = self._flown, None
+        if self._plan_ahead is None or flown is None:
+            return
+        p, command = flown
+        period = self.guidance.period
+        vn, ve = command.velocity
+        tn, te = p.target_step[0] / p.dt, p.target_step[1] / p.dt
+        hyp = p.hypotheses
+        if hyp is not None:
+            hyp = dataclasses.replace(hyp, rel_pos=hyp.rel_pos + (np.array([vn, ve]) - hyp.velocity) * period)
+        nxt = dataclasses.replace(
+            p, rel_pos=(p.rel_pos[0] + (vn - tn) * period, p.rel_pos[1] + (ve - te) * period),
+            target_step=(tn * period, te * period), prev_heading=command.heading, dt=period,
+            hypotheses=hyp, planned_turn_rate=None)
+        rate = self._plan_ahead(nxt)
+        if rate is not None:
+            self._ahead = (command, rate)

@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 from rangeloc_sim.scenario import load_scenario
 
-from rangeloc_mav.config import GuidanceConfig
+from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
+from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
 from rangeloc_mav.guidance.band import BandStrategy
-from rangeloc_mav.guidance.law import wrap_angle
+from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
 from rangeloc_mav.guidance.plan import PlanStrategy
 from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses
+from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.resources import config_file
 
 CFG = GuidanceConfig(strategy="plan", speed=8.0, max_turn_rate=0.5)
@@ -86,3 +88,72 @@ def test_a_far_arc_of_hypotheses_is_closed_on_not_flown_along() -> None:
     d = PlanStrategy(CFG)(_problem(hyp))
     assert d.family == "plan"
     assert wrap_angle(d.heading) == pytest.approx(0.5 * 0.1)  # the hardest right turn, towards them
+
+
+def test_primitives_are_scored_beside_the_hot_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The closed loop calls Localiser.refresh() after each step, as the service does once the
+    setpoint has left: every planned step but the first of a planning stretch flies the turn rate
+    chosen ahead, and step() scores no primitive for them (the 0.2-0.4 ms stays off the hot path)."""
+    scored = {"step": 0, "refresh": 0}
+    phase = ["step"]
+    best = PlanStrategy._best_turn_rate
+    refresh = Localiser.refresh
+
+    def counted(self: PlanStrategy, p: GuidanceProblem) -> float:
+        scored[phase[0]] += 1
+        return best(self, p)
+
+    def refreshing(self: Localiser) -> None:
+        phase[0] = "refresh"
+        try:
+            refresh(self)
+        finally:
+            phase[0] = "step"
+
+    monkeypatch.setattr(PlanStrategy, "_best_turn_rate", counted)
+    monkeypatch.setattr(Localiser, "refresh", refreshing)
+    sc = load_scenario(config_file("scenarios", "ring-start.yaml"))
+    rec = run_closed_loop(sc, "plan", run_seed(0, 0), record_problems=True)
+    fams = [d.family for _, d in rec.problems]
+    planned = [p for p, d in rec.problems if d.family == "plan"]
+    stretches = sum(f == "plan" and (k == 0 or fams[k - 1] != "plan") for k, f in enumerate(fams))
+    assert len(planned) >= 20
+    assert sum(p.planned_turn_rate is None for p in planned) == stretches == scored["step"]
+    assert scored["refresh"] >= len(planned) - stretches
+    # the turn flown is the one chosen ahead, over the step's own dt
+    p, d = next((p, d) for p, d in rec.problems if d.family == "plan" and p.planned_turn_rate is not None)
+    assert d.heading == pytest.approx(wrap_angle(p.prev_heading + p.planned_turn_rate * p.dt))
+
+
+def test_a_turn_chosen_ahead_is_used_only_for_the_step_right_after_its_command() -> None:
+    """Chosen after command k, it is for step k+1 only: once the caller drops the last command (the
+    service does when it was not flying guidance), the next step chooses afresh."""
+    est = EstimatorConfig(sigma_r=1.0, range_geometry="horizontal", init=InitConfig(mode="ring"))
+    seen: list[GuidanceProblem] = []
+    plan = PlanStrategy(CFG)
+
+    class Seen:
+        plan_ahead = plan.plan_ahead
+
+        def __call__(self, p: GuidanceProblem) -> HeadingDecision:
+            seen.append(p)
+            return plan(p)
+
+    loc = Localiser(est, CFG, strategy=Seen())
+    pos, vel, target = np.array([0.0, 0.0]), np.array([8.0, 0.0]), np.array([60.0, 40.0])
+    rng = np.random.default_rng(3)
+    for k in range(60):
+        t = 0.1 * k
+        if k == 40:
+            loc.last_command = None
+        before = len(seen)
+        r = float(np.hypot(*(pos - target))) + rng.standard_normal()
+        res = loc.step(RangeMeasurement(t, r), OwnState(t, tuple(pos), tuple(vel), 0.0))
+        if res.command is not None:
+            vel = np.array(res.command.velocity)
+        if k == 40:
+            assert len(seen) == before + 1 and seen[-1].planned_turn_rate is None
+        loc.refresh()
+        pos = pos + 0.1 * vel
+    planned = [p for p in seen if p.hypotheses is not None]
+    assert sum(p.planned_turn_rate is not None for p in planned) >= 10  # it did plan ahead here

@@ -10,6 +10,7 @@ Each figure is the median over `repeats` batches of the mean microseconds per ca
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import platform
 import statistics
@@ -126,7 +127,10 @@ def measure_plan(runs: int = 2) -> dict[str, float]:
         times: list[float] = []
         for seed in range(runs):
             rec = run_closed_loop(scenario, "plan", seed=seed, record_problems=True)
-            problems = [p for p, _ in rec.problems if key == "paper" or p.hypotheses is not None]
+            # each decision whole, as if nothing had been chosen ahead: the choice is timed wherever
+            # the service makes it (beside the hot path since plan_ahead)
+            problems = [dataclasses.replace(p, planned_turn_rate=None) for p, _ in rec.problems
+                        if key == "paper" or p.hypotheses is not None]
             strategy = make_strategy(gcfg, np.random.default_rng(0))
             strategy(problems[0])  # warm: lazy imports and caches
             strategy = make_strategy(gcfg, np.random.default_rng(0))

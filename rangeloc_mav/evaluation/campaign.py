@@ -369,8 +369,10 @@ def run_task(task: RunTask) -> RunOutcome:
             gcfg = guidance_config(task.scenario, task.strategy)
             make_strategy(gcfg, np.random.default_rng(0))(rec.problems[0][0])  # warm: lazy imports, caches
             strat = make_strategy(gcfg, np.random.default_rng(0))  # fresh: band keeps state
+            # the whole decision, as if nothing had been chosen ahead (plan_ahead's share included)
+            problems = [dataclasses.replace(p, planned_turn_rate=None) for p, _ in rec.problems]
             t1 = time.perf_counter_ns()
-            for problem, _ in rec.problems:
+            for problem in problems:
                 strat(problem)
             decision_ns = time.perf_counter_ns() - t1
     except (ConfigError, ScenarioError) as exc:  # two-argument exceptions do not unpickle

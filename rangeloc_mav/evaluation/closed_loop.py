@@ -184,15 +184,19 @@ class RunRecord:
         return np.column_stack([rel, self.height_m])
 
 
-def _recording(
-    strategy: HeadingStrategy, sink: list[tuple[GuidanceProblem, HeadingDecision]]
-) -> HeadingStrategy:
-    def recorded(p: GuidanceProblem) -> HeadingDecision:
-        d = strategy(p)
-        sink.append((p, d))
-        return d
+class _Recording:
+    """A strategy that records each (problem, decision); it plans ahead if the strategy does."""
 
-    return recorded
+    def __init__(self, strategy: HeadingStrategy,
+                 sink: list[tuple[GuidanceProblem, HeadingDecision]]) -> None:
+        self.strategy, self.sink = strategy, sink
+        if hasattr(strategy, "plan_ahead"):
+            self.plan_ahead = strategy.plan_ahead
+
+    def __call__(self, p: GuidanceProblem) -> HeadingDecision:
+        d = self.strategy(p)
+        self.sink.append((p, d))
+        return d
 
 
 def run_closed_loop(
@@ -221,7 +225,7 @@ def run_closed_loop(
     strat = make_strategy(gcfg, world.rng)
     problems: list[tuple[GuidanceProblem, HeadingDecision]] = []
     if record_problems:
-        strat = _recording(strat, problems)
+        strat = _Recording(strat, problems)
     loc = Localiser(ecfg, gcfg, strategy=strat, min_standoff=min_standoff)
 
     n = scenario.steps + 1
@@ -258,6 +262,7 @@ def run_closed_loop(
             range_m[k] = reading.range
             own = OwnState(t, (obs.north, obs.east), (obs.vn, obs.ve), obs.course, obs.down)
             res = loc.step(RangeMeasurement(t, reading.range), own)
+            loc.refresh()  # as the service does, once the command has left
             est = res.update.estimate
             if est is not None:
                 estimate[k] = (*est.position, *est.velocity)

@@ -27,7 +27,10 @@ the mixture, or the hypotheses' weighted spread of positions,
     spread = sqrt(sum_i w_i |p_i - p_mean|^2),
 falls below SPREAD_HANDOVER_M (or there is no bank: a prior start, a collapsed bank), it is `band`
 (docs/band.md).
-Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses.
+Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses, 0.2-0.4 ms
+for the 40-120 of a ring start. That is beside the hot path: after a command has left, the Localiser
+asks `plan_ahead` for the next step's turn rate (the mixture and the observer predicted one period on)
+and hands it back in that step's problem, which then only checks the hand-over and turns.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import numpy as np
 from rangeloc_mav.config import GuidanceConfig
 from rangeloc_mav.guidance.band import BandStrategy
 from rangeloc_mav.guidance.law import HeadingDecision, information_gain, wrap_angle
-from rangeloc_mav.guidance.strategies import GuidanceProblem
+from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses
 
 # 9 constant turn rates and 3 s ahead: the issue's measured hint (longer horizons did not add)
 TURN_RATES = 9
@@ -76,15 +79,36 @@ class PlanStrategy:
         self.band.reset()
         self.planned = 0
 
-    def __call__(self, p: GuidanceProblem) -> HeadingDecision:
-        hyp = p.hypotheses
+    def _planning(self, hyp: Hypotheses | None) -> bool:
+        """Still a mixture to resolve: no hypothesis dominates and they lie apart."""
         if hyp is None or len(hyp.weights) < 2 or float(np.max(hyp.weights)) >= DOMINANT_WEIGHT:
-            return self.band(p)
+            return False
         w = hyp.weights / hyp.weights.sum()
         centre = w @ hyp.rel_pos
-        if math.sqrt(float(w @ ((hyp.rel_pos - centre) ** 2).sum(axis=1))) < SPREAD_HANDOVER_M:
+        return math.sqrt(float(w @ ((hyp.rel_pos - centre) ** 2).sum(axis=1))) >= SPREAD_HANDOVER_M
+
+    def __call__(self, p: GuidanceProblem) -> HeadingDecision:
+        if not self._planning(p.hypotheses):
             return self.band(p)
         self.planned += 1
+        # the turn rate chosen ahead (plan_ahead, after the last command left), else chosen now
+        rate = p.planned_turn_rate if p.planned_turn_rate is not None else self._best_turn_rate(p)
+        heading = wrap_angle(p.prev_heading + rate * p.dt)
+        j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
+        limited = abs(rate) >= p.max_turn_rate - 1e-12 and p.max_turn_rate > 0
+        return HeadingDecision(heading, j, "plan", limited)
+
+    def plan_ahead(self, p: GuidanceProblem) -> float | None:
+        """The turn rate for the step `p` describes (predicted from the step before), chosen beside
+        the hot path: the Localiser hands it back in that step's problem (planned_turn_rate).
+        None when that step will not plan."""
+        return self._best_turn_rate(p) if self._planning(p.hypotheses) else None
+
+    def _best_turn_rate(self, p: GuidanceProblem) -> float:
+        """(P1)-(P5): the turn rate of the best-scoring primitive."""
+        hyp = p.hypotheses
+        assert hyp is not None
+        w = hyp.weights / hyp.weights.sum()
         rates = np.linspace(-p.max_turn_rate, p.max_turn_rate, TURN_RATES)  # (P1)
         tau = np.arange(1, SAMPLES + 1) * (HORIZON_S / SAMPLES)  # (S,)
         # heading along each primitive, integrated exactly for a constant turn rate
@@ -112,11 +136,7 @@ class PlanStrategy:
             too_close = (r[:, live, :] < self.clearance_m).any(axis=(1, 2))  # (P4)
             if not too_close.all():
                 score = np.where(too_close, -np.inf, score)
-        best = int(np.argmax(score))
-        heading = wrap_angle(h0 + rates[best] * p.dt)
-        j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
-        limited = abs(rates[best]) >= p.max_turn_rate - 1e-12 and p.max_turn_rate > 0
-        return HeadingDecision(heading, j, "plan", limited)
+        return float(rates[int(np.argmax(score))])
 
 
 def make_plan(config: GuidanceConfig, clearance_m: float = 5.0) -> PlanStrategy:

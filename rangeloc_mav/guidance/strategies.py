@@ -34,7 +34,8 @@ class Hypotheses:
 @dataclass(frozen=True, slots=True)
 class GuidanceProblem:
     """The one-step problem: rel_pos = observer - target estimate (m, NED), target_step = v_t*dt;
-    `hypotheses` while the estimator still holds several (None otherwise)."""
+    `hypotheses` while the estimator still holds several (None otherwise); `planned_turn_rate` the
+    turn rate a planning strategy chose for this step ahead of it (its `plan_ahead`), if any."""
 
     rel_pos: tuple[float, float]
     target_step: tuple[float, float]
@@ -43,6 +44,7 @@ class GuidanceProblem:
     dt: float
     max_turn_rate: float
     hypotheses: Hypotheses | None = None
+    planned_turn_rate: float | None = None
 
 
 HeadingStrategy = Callable[[GuidanceProblem], HeadingDecision]
