@@ -201,13 +201,14 @@ class _Recording:
 
 def run_closed_loop(
     scenario: Scenario,
-    strategy: str = "analytic",
+    strategy: str | None = None,
     seed: int = 0,
     record_problems: bool = False,
     estimator: EstimatorConfig | None = None,
     min_standoff: float = SafetyConfig.min_standoff,
 ) -> RunRecord:
-    """One closed-loop run of `scenario` flying `strategy`, world seeded with `seed`.
+    """One closed-loop run of `scenario` flying `strategy` (None: the scenario's `guidance.strategy`,
+    else the default, as `simulate` flies it), world seeded with `seed`.
 
     `estimator` replaces the scenario's estimator section (used to try tunings); its prior, when
     `init.mode` is prior and no position is given, is drawn from the world as for the scenario.
@@ -454,14 +455,15 @@ class MonteCarloResult:
 
 def run_monte_carlo(
     scenario: Scenario,
-    strategy: str = "analytic",
+    strategy: str | None = None,
     runs: int = 100,
     seed: int = 0,
     progress: ProgressFn | None = None,
     keep_records: bool = False,
     estimator: EstimatorConfig | None = None,
 ) -> MonteCarloResult:
-    """`runs` closed-loop runs of `strategy` on `scenario`; see MonteCarloResult for the fields.
+    """`runs` closed-loop runs of `strategy` (None: the scenario's, as in run_closed_loop) on
+    `scenario`; see MonteCarloResult for the fields.
 
     Run i's world is seeded with run_seed(seed, i). progress(done, runs) is called after each run.
     keep_records keeps every RunRecord (memory). `estimator` replaces the scenario's estimator
@@ -471,6 +473,7 @@ def run_monte_carlo(
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     gcfg = guidance_config(scenario, strategy)  # fail on a bad strategy before any work
+    strategy = gcfg.strategy
     records: list[RunRecord] = []
     errors, bound_sq, model_sq = [], [], []
     max_rate, min_range = 0.0, math.inf
