@@ -61,6 +61,30 @@ class Command:
 
 
 @dataclass(frozen=True, slots=True)
+class _Flown:
+    """The last step as refresh() needs it: its problem and command, the estimate's velocity (m/s),
+    the time since the step before (s), and the tracker's restart count then."""
+
+    problem: GuidanceProblem
+    command: Command
+    target_velocity: tuple[float, float]
+    interval_s: float
+    restarts: int
+
+
+@dataclass(frozen=True, slots=True)
+class _TurnAhead:
+    """A turn rate (rad/s) chosen by refresh() for one step: the one after `after`, due at `time_s`
+    (one interval on), on a track with `restarts` restarts."""
+
+    after: Command
+    time_s: float
+    interval_s: float
+    rate: float
+    restarts: int
+
+
+@dataclass(frozen=True, slots=True)
 class StepResult:
     update: TrackerUpdate
     command: Command | None
@@ -89,8 +113,8 @@ class Localiser:
         # command has left, and gets it back in that step's problem (planned_turn_rate)
         self._plan_ahead: Callable[[GuidanceProblem], float | None] | None = getattr(
             self.strategy, "plan_ahead", None)
-        self._flown: tuple[GuidanceProblem, Command] | None = None  # the last step, for refresh()
-        self._ahead: tuple[Command, float] | None = None  # (the command it follows, the turn rate)
+        self._flown: _Flown | None = None  # the last step, for refresh()
+        self._ahead: _TurnAhead | None = None
 
     def _height(self, own: OwnState) -> float:
         """The observer's height above the target (m; 0 when the ranges are horizontal)."""
@@ -126,19 +150,22 @@ class Localiser:
 
     def step(self, measurement: RangeMeasurement, own: OwnState) -> StepResult:
         """Use one range taken at `own.time_s` from `own.position`; return the next command."""
+        # a turn chosen ahead is for this step or none: taken (or dropped) first, whatever follows
+        ahead = self._ahead
+        self._ahead = self._flown = None
         self.clearance.observe(measurement.time_s, measurement.range_m, own.velocity)
         update = self.tracker.process(measurement, own.ned)
         est = update.estimate
-        ahead, self._ahead, self._flown = self._ahead, None, None
         if est is None or not est.healthy:
             return StepResult(update, self._kept_command_cleared(own))
         last = self.last_command
         prev = own.heading if last is None else last.heading
         # dt of this step: the time since the last command, never more than the nominal period,
         # so that the heading change per step stays within max_turn_rate * dt of real time.
-        dt = self.guidance.period
+        dt = interval = self.guidance.period
         if last is not None:
-            dt = min(max(measurement.time_s - last.time_s, _MIN_STEP_S), dt)
+            interval = max(measurement.time_s - last.time_s, _MIN_STEP_S)
+            dt = min(interval, dt)
         sigma = est.range_sigma_m if math.isfinite(est.range_sigma_m) else self.tracker.config.sigma_r
         rel = (own.position[0] - est.position[0], own.position[1] - est.position[1])
         if rel[0] == 0.0 and rel[1] == 0.0:  # estimate on top of us: keep the heading
@@ -151,8 +178,7 @@ class Localiser:
             dt=dt,
             max_turn_rate=self.guidance.max_turn_rate,
             hypotheses=self._hypotheses(own, sigma) if self._wants_hypotheses else None,
-            # chosen ahead only for the step right after the command it followed
-            planned_turn_rate=ahead[1] if ahead is not None and last is ahead[0] else None,
+            planned_turn_rate=ahead.rate if self._is_due(ahead, last, measurement.time_s) else None,
         )
         decision = self.strategy(problem)
         heading = wrap_angle(decision.heading)
@@ -169,28 +195,38 @@ class Localiser:
             limited=clear.limited,
         )
         self.last_command = command
-        self._flown = (problem, command)
+        self._flown = _Flown(problem, command, est.velocity, interval, self.tracker.reinitialisations)
         return StepResult(update, command)
+
+    def _is_due(self, ahead: _TurnAhead | None, last: Command | None, time_s: float) -> bool:
+        """Was `ahead` chosen for this step: right after the command it followed (not one the caller
+        dropped), about one interval later (not after a lost range, nor a burst), on the same track
+        (no restart in between, nor on this range)?"""
+        return (ahead is not None and last is ahead.after
+                and abs(time_s - ahead.time_s) <= 0.25 * ahead.interval_s
+                and self.tracker.reinitialisations == ahead.restarts)
 
     def refresh(self) -> None:
         """Beside the hot path, after the last step's command has left: a strategy that plans ahead
-        chooses the next step's turn rate now, on the problem predicted one period on (the observer
-        along the command, each hypothesis along its own velocity, the estimate along its own).
-        Optional: without it, the strategy chooses within the next step()."""
+        chooses the next step's turn rate now, on the problem predicted one interval on (the
+        observer along the command, each hypothesis and the estimate along their own velocities;
+        the interval is the last one between ranges). Optional: without it, the strategy chooses
+        within the next step()."""
         flown, self._flown = self._flown, None
         if self._plan_ahead is None or flown is None:
             return
-        p, command = flown
-        period = self.guidance.period
-        vn, ve = command.velocity
-        tn, te = p.target_step[0] / p.dt, p.target_step[1] / p.dt
+        p, command, h = flown.problem, flown.command, flown.interval_s
+        v_obs = np.array(command.velocity)
+        v_tgt = np.array(flown.target_velocity)
         hyp = p.hypotheses
-        if hyp is not None:
-            hyp = dataclasses.replace(hyp, rel_pos=hyp.rel_pos + (np.array([vn, ve]) - hyp.velocity) * period)
+        if hyp is not None:  # rel_pos = observer - hypothesis, each moving at its own velocity
+            hyp = dataclasses.replace(hyp, rel_pos=hyp.rel_pos + (v_obs - hyp.velocity) * h)
+        rel = np.array(p.rel_pos) + (v_obs - v_tgt) * h
+        dt = min(h, self.guidance.period)  # as step() will take it
         nxt = dataclasses.replace(
-            p, rel_pos=(p.rel_pos[0] + (vn - tn) * period, p.rel_pos[1] + (ve - te) * period),
-            target_step=(tn * period, te * period), prev_heading=command.heading, dt=period,
-            hypotheses=hyp, planned_turn_rate=None)
+            p, rel_pos=(float(rel[0]), float(rel[1])),
+            target_step=(float(v_tgt[0] * dt), float(v_tgt[1] * dt)),
+            prev_heading=command.heading, dt=dt, hypotheses=hyp, planned_turn_rate=None)
         rate = self._plan_ahead(nxt)
         if rate is not None:
-            self._ahead = (command, rate)
+            self._ahead = _TurnAhead(command, command.time_s + h, h, rate, flown.restarts)

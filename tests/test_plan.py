@@ -125,35 +125,64 @@ def test_primitives_are_scored_beside_the_hot_path(monkeypatch: pytest.MonkeyPat
     assert d.heading == pytest.approx(wrap_angle(p.prev_heading + p.planned_turn_rate * p.dt))
 
 
-def test_a_turn_chosen_ahead_is_used_only_for_the_step_right_after_its_command() -> None:
-    """Chosen after command k, it is for step k+1 only: once the caller drops the last command (the
-    service does when it was not flying guidance), the next step chooses afresh."""
+class _Seen:
+    """`plan`, recording the problems posed to it and those it was asked to plan ahead for."""
+
+    def __init__(self) -> None:
+        self.plan = PlanStrategy(CFG)
+        self.posed: list[GuidanceProblem] = []
+        self.ahead_for: list[GuidanceProblem] = []
+
+    def __call__(self, p: GuidanceProblem) -> HeadingDecision:
+        self.posed.append(p)
+        return self.plan(p)
+
+    def plan_ahead(self, p: GuidanceProblem) -> float | None:
+        self.ahead_for.append(p)
+        return self.plan.plan_ahead(p)
+
+
+def test_the_turn_chosen_ahead_is_predicted_right_and_used_only_when_due() -> None:
+    """refresh() plans on the problem one interval on: the observer moved along the command (the
+    flight below flies it exactly), each hypothesis along its own velocity, turning from the
+    command's heading. The next step uses that turn only if it is due: not once the caller dropped
+    the command, not after a lost range, not on the range that restarts the track."""
     est = EstimatorConfig(sigma_r=1.0, range_geometry="horizontal", init=InitConfig(mode="ring"))
-    seen: list[GuidanceProblem] = []
-    plan = PlanStrategy(CFG)
-
-    class Seen:
-        plan_ahead = plan.plan_ahead
-
-        def __call__(self, p: GuidanceProblem) -> HeadingDecision:
-            seen.append(p)
-            return plan(p)
-
-    loc = Localiser(est, CFG, strategy=Seen())
+    seen = _Seen()
+    loc = Localiser(est, CFG, strategy=seen)
     pos, vel, target = np.array([0.0, 0.0]), np.array([8.0, 0.0]), np.array([60.0, 40.0])
     rng = np.random.default_rng(3)
-    for k in range(60):
-        t = 0.1 * k
-        if k == 40:
-            loc.last_command = None
-        before = len(seen)
-        r = float(np.hypot(*(pos - target))) + rng.standard_normal()
+    checked, used, t, t_last, restarted_posing = 0, 0, 0.0, None, False
+    for k in range(90):
+        t = round(t + (0.2 if k == 40 else 0.1), 9)  # k = 40: one range lost
+        if k == 30:
+            loc.last_command = None  # the service does this when it was not flying guidance
+        restarts = loc.tracker.reinitialisations
+        r = float(np.hypot(*(pos - target))) + (80.0 if 55 <= k < 76 else rng.standard_normal())
+        n_posed = len(seen.posed)
         res = loc.step(RangeMeasurement(t, r), OwnState(t, tuple(pos), tuple(vel), 0.0))
+        new = seen.posed[n_posed:]
+        if new and new[0].planned_turn_rate is not None:
+            used += 1
+        if k in (30, 40, 41) or loc.tracker.reinitialisations != restarts:
+            assert all(p.planned_turn_rate is None for p in new), k
         if res.command is not None:
             vel = np.array(res.command.velocity)
-        if k == 40:
-            assert len(seen) == before + 1 and seen[-1].planned_turn_rate is None
+        interval = 0.1 if t_last is None or k == 30 else t - t_last  # since the last command
+        bank = loc.tracker.bank
+        n_ahead = len(seen.ahead_for)
         loc.refresh()
+        if len(seen.ahead_for) > n_ahead and bank is not None:
+            p, cmd = seen.ahead_for[-1], res.command
+            assert cmd is not None and p.prev_heading == cmd.heading and p.dt == pytest.approx(0.1)
+            # one interval on: the observer along the command, each hypothesis along its velocity
+            ahead = (pos + interval * vel) - (bank.x[:, :2] + interval * bank.x[:, 2:4])
+            assert p.hypotheses is not None
+            np.testing.assert_allclose(p.hypotheses.rel_pos, ahead, atol=1e-9)
+            checked += 1
         pos = pos + 0.1 * vel
-    planned = [p for p in seen if p.hypotheses is not None]
-    assert sum(p.planned_turn_rate is not None for p in planned) >= 10  # it did plan ahead here
+        t_last = t if res.command is not None else t_last
+        restarted_here = loc.tracker.reinitialisations != restarts
+        restarted_posing = restarted_posing or (restarted_here and bool(new))
+    assert restarted_posing  # the 20th outlier in a row restarted the track, and it was flown on
+    assert checked >= 10 and used >= 10  # it did plan ahead, and fly what it planned

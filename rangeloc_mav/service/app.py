@@ -482,7 +482,8 @@ class Service:
                                              restarted=restarted, settled=settled))
         if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:
             self._record_decision(cmd, velocity, m.range_m, pose)
-        self.localiser.refresh()  # `plan` chooses the next step's turn now, beside the hot path
+        if self.supervisor.stream == Stream.GUIDANCE:  # else the next step drops the command anyway
+            self.localiser.refresh()  # `plan` chooses the next step's turn now, beside the hot path
 
     def _record_decision(self, cmd: Any, velocity: tuple[float, float], range_m: float, pose: Any) -> None:
         """A flown guidance decision: RL_CMD in the tlog, and the turn-rate counter."""
