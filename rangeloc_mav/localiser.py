@@ -203,7 +203,7 @@ class Localiser:
         dropped), about one interval later (not after a lost range, nor a burst), on the same track
         (no restart in between, nor on this range)?"""
         return (ahead is not None and last is ahead.after
-                and abs(time_s - ahead.time_s) <= 0.25 * ahead.interval_s
+                and abs(time_s - ahead.time_s) < 0.5 * ahead.interval_s
                 and self.tracker.reinitialisations == ahead.restarts)
 
     def refresh(self) -> None:
