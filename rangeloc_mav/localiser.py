@@ -213,8 +213,8 @@ class Localiser:
         the interval is the last one between ranges). Optional: without it, the strategy chooses
         within the next step()."""
         flown, self._flown = self._flown, None
-        if self._plan_ahead is None or flown is None:
-            return
+        if self._plan_ahead is None or flown is None or flown.problem.hypotheses is None:
+            return  # nothing to plan over (no ring bank): the next step is band's, and cheap
         p, command, h = flown.problem, flown.command, flown.interval_s
         v_obs = np.array(command.velocity)
         v_tgt = np.array(flown.target_velocity)
