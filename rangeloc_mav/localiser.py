@@ -74,11 +74,10 @@ class _Flown:
 
 @dataclass(frozen=True, slots=True)
 class _TurnAhead:
-    """A turn rate (rad/s) chosen by refresh() for one step: the one after `after`, due at `time_s`
-    (one interval on), on a track with `restarts` restarts."""
+    """A turn rate (rad/s) chosen by refresh() for one step: the one after `after`, due one interval
+    (s) after it, on a track with `restarts` restarts."""
 
     after: Command
-    time_s: float
     interval_s: float
     rate: float
     restarts: int
@@ -203,7 +202,7 @@ class Localiser:
         dropped), about one interval later (not after a lost range, nor a burst), on the same track
         (no restart in between, nor on this range)?"""
         return (ahead is not None and last is ahead.after
-                and abs(time_s - ahead.time_s) < 0.5 * ahead.interval_s
+                and abs(time_s - ahead.after.time_s - ahead.interval_s) < 0.5 * ahead.interval_s
                 and self.tracker.reinitialisations == ahead.restarts)
 
     def refresh(self) -> None:
@@ -229,4 +228,4 @@ class Localiser:
             prev_heading=command.heading, dt=dt, hypotheses=hyp, planned_turn_rate=None)
         rate = self._plan_ahead(nxt)
         if rate is not None:
-            self._ahead = _TurnAhead(command, command.time_s + h, h, rate, flown.restarts)
+            self._ahead = _TurnAhead(command, h, rate, flown.restarts)

@@ -29,7 +29,7 @@ falls below SPREAD_HANDOVER_M (or there is no bank: a prior start, a collapsed b
 (docs/band.md).
 Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses, 0.2-0.4 ms
 for the 40-120 of a ring start. That is beside the hot path: after a command has left, the Localiser
-asks `plan_ahead` for the next step's turn rate (the mixture and the observer predicted one period on)
+asks `plan_ahead` for the next step's turn rate (the mixture and the observer predicted one interval on)
 and hands it back in that step's problem, which then only checks the hand-over and turns.
 """
 
