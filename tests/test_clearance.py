@@ -10,7 +10,7 @@ import pytest
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
-from rangeloc_mav.guidance.clearance import RangeClearance, limit_standoff
+from rangeloc_mav.guidance.clearance import FLEE_CLEAR_M, FLEE_MAX_S, RangeClearance, limit_standoff
 from rangeloc_mav.localiser import Localiser, OwnState
 
 
@@ -69,6 +69,52 @@ def test_a_target_driving_at_a_still_observer_is_fled() -> None:
     out = rule.apply((0.0, 8.0), (7.0, 0.0), (0.0, 0.0), 0.0, 0.5, 0.5, target_velocity=(6.0, 0.0))
     assert out.limited == "measured range"
     assert out.velocity == pytest.approx((8.0, 0.0))
+
+
+def walk_in(rule: RangeClearance, start_t: float, start_r: float, rate: float, n: int,
+            own: tuple[float, float] = (0.0, 0.0)) -> float:
+    """n ranges every 0.1 s from start_r closing at `rate` m/s, the observer at velocity `own`."""
+    for k in range(n):
+        rule.observe(start_t + 0.1 * k, start_r - rate * 0.1 * k, own)
+    return start_r - rate * 0.1 * (n - 1)
+
+
+def test_a_target_walking_at_a_still_observer_with_no_direction_is_fled_and_judged() -> None:
+    """We are still, the estimate is 20 m away while the range says 6 m and closing at 2.5 m/s
+    (a wrong estimate; campaign seed 3 in the plane, geometry 88: stopped for, not fled, `plan`
+    passed 1.3 m from a walking target). Standing is being run into: flee. The estimate does not
+    agree with the range, so the direction is the best there is (against our last motion: none,
+    so north); the flee's own ranges then judge it."""
+    rule = RangeClearance(5.0)
+    walk_in(rule, 0.0, 8.5, 2.5, 10)  # ... 6.25 m at 0.9 s, still
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0)
+    assert out.limited == "measured range"
+    assert out.velocity == pytest.approx((8.0, 0.0))  # flee at the commanded speed
+    # north was toward the target: the flee's ranges close at 2.5 + 8 m/s -> stop, then turn round
+    r = walk_in(rule, 1.0, 6.0, 10.5, 4, own=(8.0, 0.0))  # ... 2.85 m at 1.3 s
+    out = rule.apply((0.0, 8.0), (8.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
+    assert out.limited == "measured range" and out.velocity == pytest.approx((0.0, 0.0))
+    rule.observe(1.4, r - 0.25, (0.0, 0.0))  # stopped
+    out = rule.apply((0.0, 8.0), (8.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0)
+    assert out.limited == "measured range" and out.velocity == pytest.approx((-8.0, 0.0))
+    # south opens the range: the flee goes on until it is FLEE_CLEAR_M clear of the standoff
+    r = walk_in(rule, 1.5, r, -5.5, 5, own=(-8.0, 0.0))
+    out = rule.apply((0.0, 8.0), (4.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(-8.0, 0.0))
+    assert r - 1.0 < 5.0 + FLEE_CLEAR_M and out.velocity == pytest.approx((-8.0, 0.0))
+    walk_in(rule, 2.0, 5.0 + FLEE_CLEAR_M + 2.0, -5.5, 5, own=(-8.0, 0.0))
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(-8.0, 0.0))
+    assert out.velocity != pytest.approx((-8.0, 0.0))  # ended: the rule judges afresh
+
+
+def test_a_flee_that_ran_into_nothing_ends_after_its_time() -> None:
+    rule = RangeClearance(5.0)
+    walk_in(rule, 0.0, 8.5, 2.5, 10)
+    first = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0)
+    assert first.velocity == pytest.approx((8.0, 0.0))
+    for k in range(int(FLEE_MAX_S / 0.1) + 1):  # the range stays at 6 m (it walks beside us)
+        rule.observe(1.0 + 0.1 * k, 6.0, (8.0, 0.0))
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
+    assert out.velocity != pytest.approx((8.0, 0.0))
 
 
 def test_an_uncertain_direction_caps_the_speed_in_every_direction() -> None:
@@ -140,3 +186,24 @@ def test_no_strategy_comes_inside_the_standoff_on_the_horizontal_campaign() -> N
     result = run_campaign(spec, ("analytic", "band", "orbit", "plan"), geometries=8, runs=3, seed=0)
     closest = {s: result.summary(s).min_range_m for s in result.strategies}
     assert min(closest.values()) >= SafetyConfig().min_standoff, closest
+
+
+def test_a_target_walking_through_a_stopped_plan_run_is_fled() -> None:
+    """The run that found the gap: the campaign in the plane, seed 3, geometry 88, run 2 (an 8.7 m/s
+    vehicle, a target walking at 2.6 m/s). Stopped for and not fled, `plan` passed 1.31 m from it."""
+    import dataclasses
+
+    from rangeloc_mav.evaluation.campaign import (
+        draw_geometry,
+        geometry_scenario,
+        load_campaign_spec,
+        world_seed,
+    )
+    from rangeloc_mav.evaluation.closed_loop import run_closed_loop
+    from rangeloc_mav.resources import config_file
+
+    spec = load_campaign_spec(config_file("campaigns", "multicopter.yaml"))
+    spec = dataclasses.replace(spec, sensor=dataclasses.replace(spec.sensor, geometry="horizontal"))
+    scenario = geometry_scenario(spec, draw_geometry(spec, 3, 88))
+    rec = run_closed_loop(scenario, "plan", world_seed(3, 88, 2))
+    assert float(np.min(rec.true_range_m)) >= 5.0

@@ -13,10 +13,17 @@ direction can be wrong (a ring start, a wrong collapse), the measured range also
 inside the slow-down zone, if the ranges of the last RATE_WINDOW_S close faster than allowed, the
 whole velocity is scaled down by the ratio (the range rate is linear in the observer's velocity),
 to a stop at the standoff, whatever the estimate says.
+
+A still observer that the ranges close on beyond doubt is being run into: it flees, at the
+commanded speed, along the estimate's direction when that is known, else along the best guess
+there is; and the flee's own ranges judge it. Closing faster than while still means the direction
+has a part toward the target: it turns (FLEE_TURNS). It ends FLEE_CLEAR_M clear of the standoff,
+or after FLEE_MAX_S, when the rule judges afresh.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -34,6 +41,12 @@ STILL_SPEED = 0.5  # m/s: below this the observer is still (moving inward slower
 STILL_RATE_SIGMAS = 3.0  # a still observer flees a range closing beyond this many sigmas
 TARGET_SPEED_MARGIN = 2.0  # m/s over the estimated target speed that a closing may be explained by
 CONSISTENT_SIGMAS = 3.0  # the estimate's distance within this many sigmas of the measured range
+FLEE_MAX_S = 3.0  # s a flee lasts at most before the rule judges afresh
+FLEE_CLEAR_M = 2.0  # m beyond min_standoff (measured, less its sigmas) at which a flee ends
+# A flee whose own ranges close faster than they did while still turned toward the target: the
+# next direction is the flee's turned by these (rad) in turn. One of four at right angles always
+# opens on a target slower than cos(45 deg) of our speed.
+FLEE_TURNS = (math.pi, math.pi / 2, math.pi)
 
 
 def limit_standoff(
@@ -91,10 +104,12 @@ class RangeClearance:
         self.horizon_s = horizon_s
         self._ranges: deque[tuple[float, float, float, float]] = deque()  # t, range, own vn, ve
         self._distrust_until = -math.inf  # the estimate's direction was contradicted: ignore it
+        self._flee: _Flee | None = None  # a flee from a still observer, in progress
 
     def reset(self) -> None:
         self._ranges.clear()
         self._distrust_until = -math.inf
+        self._flee = None
 
     def observe(self, time_s: float, range_m: float, own_velocity: tuple[float, float] = (0.0, 0.0)) -> None:
         """Every range received, accepted by the estimator or not (a gate fooled by a wrong
@@ -115,16 +130,18 @@ class RangeClearance:
         last = [p[1] for p in list(self._ranges)[-MEDIAN_SAMPLES:]]
         return max(float(np.median(last)) - CLEARANCE_SIGMAS * sigma, 0.0)
 
-    def closing_rate(self, sigma: float) -> tuple[float, float, tuple[float, float]]:
+    def closing_rate(
+        self, sigma: float, since: float = -math.inf
+    ) -> tuple[float, float, tuple[float, float]]:
         """The range's closing speed and its 1-sigma (m/s, > 0 closing), of the fits over each of
-        RATE_WINDOWS_S the most significant, and the observer's mean velocity over that window;
-        (0, inf, (0, 0)) with too few ranges."""
+        RATE_WINDOWS_S (of the ranges from `since` on) the most significant, and the observer's mean
+        velocity over that window; (0, inf, (0, 0)) with too few ranges."""
         best: tuple[float, float, tuple[float, float]] = (0.0, math.inf, (0.0, 0.0))
         if not self._ranges:
             return best
         now = self._ranges[-1][0]
         for window in RATE_WINDOWS_S:
-            pts = np.array([p for p in self._ranges if p[0] >= now - window])
+            pts = np.array([p for p in self._ranges if p[0] >= max(now - window, since)])
             if len(pts) < RATE_MIN_SAMPLES:
                 continue
             tc = pts[:, 0] - pts[:, 0].mean()
@@ -158,6 +175,9 @@ class RangeClearance:
         dn, de = observer[0] - target[0], observer[1] - target[1]
         dh = math.hypot(dn, de)
         now = self._ranges[-1][0] if self._ranges else -math.inf
+        flee = self._fleeing(now, measured, sigma, own_velocity)
+        if flee is not None:  # (d) a flee in progress goes on, judged by its own ranges
+            return Clearance((flee[0] * command_speed, flee[1] * command_speed), "measured range")
         # The estimate gives a direction while it agrees with the measured range, is sharp enough
         # (2 sigma of position within FLEE_MAX_THETA of bearing) and was not lately contradicted.
         median = measured + CLEARANCE_SIGMAS * sigma
@@ -200,20 +220,29 @@ class RangeClearance:
         if closing_3d > allowed_3d + RATE_SIGMAS * rate_sigma:
             v, limited = (0.0, 0.0), "measured range"
             explained = False
+            # still, and it closes beyond doubt: the target comes at us, whatever the window of
+            # the fit held before we stopped
+            still = math.hypot(*own_velocity) < STILL_SPEED
+            run_into = still and closing_3d > STILL_RATE_SIGMAS * rate_sigma
             if rough:
                 un, ue = dn / dh, de / dh
                 tv = target_velocity if all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
                 rel = (mean_own[0] - tv[0], mean_own[1] - tv[1])
                 foreseen = -(rel[0] * un + rel[1] * ue) * dh / math.hypot(dh, height)
                 explained = closing_3d <= foreseen + TARGET_SPEED_MARGIN + RATE_SIGMAS * rate_sigma
-                # still, and it closes beyond doubt: the target comes at us, whatever the window
-                # of the fit held before we stopped
-                still = (math.hypot(*own_velocity) < STILL_SPEED
-                         and closing_3d > STILL_RATE_SIGMAS * rate_sigma)
                 outward = own_velocity[0] * un + own_velocity[1] * ue
-                if still or (trusted and explained and outward >= -STILL_SPEED):
+                if run_into or (trusted and explained and outward >= -STILL_SPEED):
                     v = (un * command_speed, ue * command_speed)
-            if not explained and math.hypot(*own_velocity) >= STILL_SPEED:
+            if run_into and command_speed > 0.0:
+                # Standing still is being run into: flee, along the estimate's direction if it is
+                # known to 1 sigma (above), else along the best one there is (_flee_direction),
+                # and from now on let the flee's own ranges judge it (_fleeing).
+                if v == (0.0, 0.0):
+                    un, ue = self._flee_direction(dn, de, dh, agrees, mean_own)
+                    v = (un * command_speed, ue * command_speed)
+                direction = (v[0] / command_speed, v[1] / command_speed)
+                self._flee = _Flee(direction, now, self._still_closing(sigma), started=now)
+            if not explained and not still:
                 self._distrust_until = now + DISTRUST_S  # we moved, and it closed unforeseen
         if limited is None:
             return Clearance(velocity)
@@ -221,3 +250,70 @@ class RangeClearance:
         if speed > command_speed:  # never faster than the strategy asked
             v = (v[0] * command_speed / speed, v[1] * command_speed / speed)
         return Clearance(v, limited)
+
+    def _flee_direction(self, dn: float, de: float, dh: float, agrees: bool,
+                        mean_own: tuple[float, float]) -> tuple[float, float]:
+        """A unit direction to flee along with no sharp estimate: away from the estimate while it
+        agrees with the range (a blurred direction is still better than none), else against our
+        mean velocity of the fit's window (we came from there, and it was not closing then), else
+        north; the flee's ranges correct a wrong one."""
+        if agrees and dh > 0.0:
+            return dn / dh, de / dh
+        speed = math.hypot(*mean_own)
+        if speed > 0.0:
+            return -mean_own[0] / speed, -mean_own[1] / speed
+        return 1.0, 0.0
+
+    def _still_closing(self, sigma: float) -> float:
+        """The closing rate over the last ranges taken while still (the target's own approach, not
+        ours just before we stopped), 0 with too few of them to fit."""
+        since = math.inf
+        for t, _, vn, ve in reversed(self._ranges):
+            if math.hypot(vn, ve) >= STILL_SPEED:
+                break
+            since = t
+        closing, _, _ = self.closing_rate(sigma, since=since) if math.isfinite(since) else (0.0, 0.0, None)
+        return max(closing, 0.0)
+
+    def _fleeing(self, now: float, measured: float, sigma: float,
+                 own_velocity: tuple[float, float]) -> tuple[float, float] | None:
+        """The unit velocity of the flee in progress ((0, 0) while it stops to turn), or None when
+        there is none or it ended (clear of the standoff by FLEE_CLEAR_M, or FLEE_MAX_S on).
+
+        The ranges since the flee took its current direction are fitted; closing faster than the
+        target closed on us while we were still (_still_closing) means the direction has a part
+        toward it: stop, then fly the next direction (FLEE_TURNS), judged afresh from then on. A
+        multicopter stops in a step, while a turn at speed is an arc through where it was going."""
+        f = self._flee
+        if f is None:
+            return None
+        if measured - self.min_standoff >= FLEE_CLEAR_M or now - f.started >= FLEE_MAX_S or now < f.since:
+            self._flee = None
+            return None
+        if f.stopping:
+            if math.hypot(*own_velocity) >= STILL_SPEED:
+                return 0.0, 0.0
+            self._flee = f = dataclasses.replace(f, since=now, stopping=False)  # judged from here
+            return f.direction
+        closing, rate_sigma, _ = self.closing_rate(sigma, since=f.since)
+        if closing > f.closing_still + RATE_SIGMAS * rate_sigma and f.turns < len(FLEE_TURNS):
+            a = FLEE_TURNS[f.turns]
+            c, s = math.cos(a), math.sin(a)
+            d = (f.direction[0] * c - f.direction[1] * s, f.direction[0] * s + f.direction[1] * c)
+            self._flee = dataclasses.replace(f, direction=d, since=now, turns=f.turns + 1, stopping=True)
+            return 0.0, 0.0
+        return f.direction
+
+
+@dataclass(frozen=True, slots=True)
+class _Flee:
+    """A flee from a still observer: its unit direction, since when it is flown (the ranges that
+    judge it), the target's closing rate while we were still, the turns made so far, when the flee
+    began, and whether it is stopping to turn."""
+
+    direction: tuple[float, float]
+    since: float
+    closing_still: float
+    started: float
+    turns: int = 0
+    stopping: bool = False
