@@ -137,11 +137,15 @@ class Localiser:
 
     def _kept_command_cleared(self, own: OwnState) -> Command | None:
         """No estimate to fly on: the command being flown (the last one) under the clearance rule
-        on the measured range alone (no direction), or None when the rule leaves it as it is."""
+        on the measured range alone (no direction), or None when the rule leaves it as it is.
+
+        The rule gets the strategy's command (its speed along its heading), not the velocity the
+        rule left of it: after a stop that would be zero, and a flee needs a speed to flee at."""
         last = self.last_command
         if last is None:
             return None
-        clear = self.clearance.apply(last.velocity, own.position, own.position, self._height(own),
+        asked = (last.speed * math.cos(last.heading), last.speed * math.sin(last.heading))
+        clear = self.clearance.apply(asked, own.position, own.position, self._height(own),
                                      self.tracker.config.sigma_r, own_velocity=own.velocity)
         if clear.limited is None:
             return None

@@ -11,7 +11,8 @@ import pytest
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.guidance.clearance import FLEE_CLEAR_M, FLEE_MAX_S, RangeClearance, limit_standoff
-from rangeloc_mav.localiser import Localiser, OwnState
+from rangeloc_mav.guidance.law import HeadingDecision
+from rangeloc_mav.localiser import Command, Localiser, OwnState
 
 
 def test_standoff_removes_inward_velocity_only() -> None:
@@ -115,6 +116,122 @@ def test_a_flee_that_ran_into_nothing_ends_after_its_time() -> None:
         rule.observe(1.0 + 0.1 * k, 6.0, (8.0, 0.0))
     out = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
     assert out.velocity != pytest.approx((8.0, 0.0))
+
+
+def fly_at_a_still_observer(rule: RangeClearance, speed: float, lag_s: float,
+                            approach: float = 0.0, seconds: float = 8.0) -> tuple[float, int]:
+    """A target walking at `speed` straight at a hovering observer 14 m away, from bearing
+    `approach` (rad; 0: from the south, so north, the no-information flee, is right), the estimate
+    42 m off (no direction). The observer hovers until the rule flees, then flies the rule's
+    velocity through a first-order lag `lag_s`. Returns the closest true range and the flees."""
+    dt, tgt = 0.1, np.array([-14.0 * math.cos(approach), -14.0 * math.sin(approach)])
+    tv = -tgt / 14.0 * speed
+    obs, ov = np.zeros(2), np.zeros(2)
+    closest, flees, seen, fled = math.inf, 0, None, False
+    for k in range(int(seconds / dt)):
+        r = float(np.hypot(*(obs - tgt)))
+        closest = min(closest, r)
+        rule.observe(k * dt, r, (float(ov[0]), float(ov[1])))
+        here = (float(obs[0]), float(obs[1]))
+        out = rule.apply((0.0, 8.0), here, (here[0] + 30.0, here[1] + 30.0), 0.0, 0.5, 1.0,
+                         own_velocity=(float(ov[0]), float(ov[1])))
+        f = rule._flee
+        if f is not None and (seen is None or f.started != seen):
+            flees, seen = flees + 1, f.started
+        fled = fled or f is not None
+        v = np.array(out.velocity) if fled else np.zeros(2)
+        ov = ov + (1.0 if lag_s <= 0 else min(1.0, dt / lag_s)) * (v - ov)
+        obs, tgt = obs + ov * dt, tgt + tv * dt
+    return closest, flees
+
+
+@pytest.mark.parametrize("speed", [1.0, 3.0, 5.0])
+@pytest.mark.parametrize("lag_s", [0.0, 0.3])
+def test_a_fast_walker_is_fled_until_clear_of_where_the_flee_began(speed: float, lag_s: float) -> None:
+    """A target closing faster than ~2 m/s starts the flee well outside the standoff. The flee used
+    to end at FLEE_CLEAR_M beyond the standoff, i.e. at once; the stop and the next flee (against
+    our last motion: back toward the target) followed, and it came within 2.3 / 1.9 m (3 m/s,
+    ideal / 0.3 s lag) and 1.0 / 0.0 m (5 m/s). It now ends FLEE_CLEAR_M beyond where it began,
+    in one flee; a still observer also judges the closing FLEE_HORIZON_S ahead (1 m/s: 6.5 m)."""
+    closest, flees = fly_at_a_still_observer(RangeClearance(5.0), speed, lag_s)
+    assert flees == 1
+    assert closest >= 8.0, closest
+
+
+def test_a_flee_the_wrong_way_is_turned_in_time_by_an_ideal_vehicle() -> None:
+    """No direction at all, and the first guess (north) is straight at the target: the flee's own
+    ranges say so within half a second and it turns round. From the side it is a glancing pass. The
+    worst of these with a lagging vehicle is in docs/guidance.md (what the rule does not guarantee)."""
+    for approach in (math.pi, 0.75 * math.pi, 0.5 * math.pi):
+        closest, _ = fly_at_a_still_observer(RangeClearance(5.0), 3.0, 0.0, approach)
+        assert closest >= 5.5, (approach, closest)
+
+
+def test_a_flee_does_not_follow_an_estimate_the_ranges_just_contradicted() -> None:
+    """A mirror estimate 10 m north (sharp, agreeing with the range); we fly south, away from it,
+    and the range closes unforeseen: stop, and the estimate's direction is distrusted. Still, the
+    target (south) walks in: the flee must not go south, away from the distrusted estimate (it did,
+    and the range fell from 7.2 to 4.5 m before the flee turned), but against our last motion."""
+    rule = RangeClearance(5.0)
+    r = walk_in(rule, 0.0, 12.0, 9.0, 5, own=(-8.0, 0.0))  # flying south, closing at 8 + 1 m/s
+    out = rule.apply((-8.0, 0.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0, own_velocity=(-8.0, 0.0))
+    assert out.velocity == pytest.approx((0.0, 0.0))  # stopped: unforeseen
+    r = walk_in(rule, 0.5, r - 0.5, 1.0, 6)  # still; the target walks in at 1 m/s
+    out = rule.apply((-8.0, 0.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0)
+    assert rule._flee is not None
+    assert out.velocity[0] > 0.0, out.velocity  # north: away from where we were flying
+
+
+def test_an_estimate_that_sent_a_flee_the_wrong_way_is_distrusted_after_it() -> None:
+    """A still observer, a mirror estimate 10 m north (sharp, agreeing with the range), the target
+    walking in from the south: the flee goes south, away from the estimate, the ranges close at our
+    speed plus the target's and the flee turns. Once it ends, the same estimate must not be
+    trusted again at once (it was, and a strategy flew straight back south at 8 m/s)."""
+    rule = RangeClearance(5.0)
+    r = walk_in(rule, 0.0, 11.0, 1.5, 20)  # still, closing at 1.5 m/s: ... 8.15 m at 1.9 s
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0)
+    assert out.velocity == pytest.approx((-8.0, 0.0))  # away from the (mirror) estimate
+    r = walk_in(rule, 2.0, r - 0.95, 9.5, 5, own=(-8.0, 0.0))  # south was toward the target
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0, own_velocity=(-8.0, 0.0))
+    assert out.velocity == pytest.approx((0.0, 0.0))  # stop to turn
+    rule.observe(2.5, r - 0.2, (0.0, 0.0))
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0)
+    assert out.velocity == pytest.approx((8.0, 0.0))  # turned round: north
+    r = walk_in(rule, 2.6, r - 0.2, -6.5, 15, own=(8.0, 0.0))  # opening, to 12.1 m
+    out = rule.apply((-8.0, 0.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
+    assert rule._flee is None  # ended clear
+    # the strategy now flies south, away from the estimate: with the estimate trusted nothing would
+    # limit that; distrusted, the speed is capped as for an unknown direction
+    assert out.limited is not None and math.hypot(*out.velocity) < 8.0 - 1.0, out
+
+
+def test_a_flee_that_ended_clear_is_where_the_next_one_goes() -> None:
+    """No direction (the estimate disagrees with the range). The first flee (north) opened the
+    range and ended clear; stopped again, the target comes again: flee north again. Against our
+    mean velocity, the fallback, would be south: back along the flee, at the target."""
+    rule = RangeClearance(5.0)
+    r = walk_in(rule, 0.0, 8.5, 2.5, 10)
+    first = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0)
+    assert first.velocity == pytest.approx((8.0, 0.0))
+    r = walk_in(rule, 1.0, r + 0.3, -5.5, 10, own=(8.0, 0.0))  # north opens: ... 11.5 m
+    rule.apply((0.0, 8.0), (8.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
+    assert rule._flee is None  # ended clear
+    walk_in(rule, 2.0, r - 0.3, 3.0, 10)  # stopped; it walks in again at 3 m/s
+    out = rule.apply((0.0, 8.0), (8.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0)
+    assert rule._flee is not None and out.velocity == pytest.approx((8.0, 0.0))
+
+
+def test_with_no_estimate_the_kept_command_flees_at_the_strategy_speed() -> None:
+    """The estimate is gone (unhealthy) and the last command was the rule's stop: a target walking
+    at the still observer is fled at the guidance speed, not at the stop's zero (it stood still)."""
+    est = EstimatorConfig(sigma_r=0.5, range_geometry="horizontal")
+    loc = Localiser(est, GuidanceConfig(strategy="analytic", speed=8.0, max_turn_rate=0.5), min_standoff=5.0)
+
+    loc.last_command = Command(time_s=0.0, heading=0.0, speed=8.0, velocity=(0.0, 0.0),
+                               decision=HeadingDecision(0.0, 0.0, "law", False), limited="measured range")
+    walk_in(loc.clearance, 0.0, 8.5, 2.5, 10)
+    kept = loc._kept_command_cleared(OwnState(0.9, (0.0, 0.0), (0.0, 0.0), 0.0))
+    assert kept is not None and math.hypot(*kept.velocity) == pytest.approx(8.0)
 
 
 def test_an_uncertain_direction_caps_the_speed_in_every_direction() -> None:

@@ -17,8 +17,9 @@ to a stop at the standoff, whatever the estimate says.
 A still observer that the ranges close on beyond doubt is being run into: it flees, at the
 commanded speed, along the estimate's direction when that is known, else along the best guess
 there is; and the flee's own ranges judge it. Closing faster than while still means the direction
-has a part toward the target: it turns (FLEE_TURNS). It ends FLEE_CLEAR_M clear of the standoff,
-or after FLEE_MAX_S, when the rule judges afresh.
+has a part toward the target: it turns (FLEE_TURNS), and the estimate's direction is distrusted.
+It ends FLEE_CLEAR_M beyond where it began (and beyond the standoff), or after FLEE_MAX_S, when the
+rule judges afresh; a flee that ended clear is where the next one goes.
 """
 
 from __future__ import annotations
@@ -42,7 +43,17 @@ STILL_RATE_SIGMAS = 3.0  # a still observer flees a range closing beyond this ma
 TARGET_SPEED_MARGIN = 2.0  # m/s over the estimated target speed that a closing may be explained by
 CONSISTENT_SIGMAS = 3.0  # the estimate's distance within this many sigmas of the measured range
 FLEE_MAX_S = 3.0  # s a flee lasts at most before the rule judges afresh
-FLEE_CLEAR_M = 2.0  # m beyond min_standoff (measured, less its sigmas) at which a flee ends
+# s ahead that a still observer judges a closing range (it flees when the standoff is nearer than
+# that): a wrong first direction costs our speed plus the target's for the half second the flee's
+# ranges take to say so, and a stop; judged 1 s ahead, a 1 m/s walker was fled from 7 m and a
+# wrong flee with a 0.3 s velocity lag came within 2.3 m
+FLEE_HORIZON_S = 3.0
+# m beyond both min_standoff and the flee's start (measured, less its sigmas) at which a flee ends:
+# beyond the start, as a fast target starts a flee well outside the standoff (ended at the standoff
+# alone, it lasted one step, and the next flee went back along it)
+FLEE_CLEAR_M = 2.0
+FLEE_STOP_MAX_S = 1.0  # s a flee waits to be still before it turns anyway (a lagging vehicle)
+FLEE_MEMORY_S = 5.0  # s a flee that ended clear is the direction of the next one
 # A flee whose own ranges close faster than they did while still turned toward the target: the
 # next direction is the flee's turned by these (rad) in turn. One of four at right angles always
 # opens on a target slower than cos(45 deg) of our speed.
@@ -105,11 +116,13 @@ class RangeClearance:
         self._ranges: deque[tuple[float, float, float, float]] = deque()  # t, range, own vn, ve
         self._distrust_until = -math.inf  # the estimate's direction was contradicted: ignore it
         self._flee: _Flee | None = None  # a flee from a still observer, in progress
+        self._cleared: tuple[tuple[float, float], float] | None = None  # last flee that ended clear, when
 
     def reset(self) -> None:
         self._ranges.clear()
         self._distrust_until = -math.inf
         self._flee = None
+        self._cleared = None
 
     def observe(self, time_s: float, range_m: float, own_velocity: tuple[float, float] = (0.0, 0.0)) -> None:
         """Every range received, accepted by the estimator or not (a gate fooled by a wrong
@@ -139,6 +152,7 @@ class RangeClearance:
         best: tuple[float, float, tuple[float, float]] = (0.0, math.inf, (0.0, 0.0))
         if not self._ranges:
             return best
+        sigma = max(sigma, 1e-6)  # a zero sigma would make every fit infinitely significant
         now = self._ranges[-1][0]
         for window in RATE_WINDOWS_S:
             pts = np.array([p for p in self._ranges if p[0] >= max(now - window, since)])
@@ -169,6 +183,7 @@ class RangeClearance:
         (m/s); `sigma` the range noise (m); `own_velocity` the observer's now (m/s)."""
         standoff_h = math.sqrt(max(self.min_standoff ** 2 - height * height, 0.0))
         if standoff_h <= 0.0:  # high enough above the target that no horizontal motion can close in
+            self._flee = None
             return Clearance(velocity)
         measured = self.measured_distance(sigma)
         command_speed = math.hypot(*velocity)
@@ -217,13 +232,15 @@ class RangeClearance:
         #     a turn at speed is an arc). If not, its direction is wrong: stop, and distrust it.
         allowed_3d = max(0.0, measured - self.min_standoff) / self.horizon_s
         closing_3d, rate_sigma, mean_own = self.closing_rate(sigma)
-        if closing_3d > allowed_3d + RATE_SIGMAS * rate_sigma:
+        # still, and it closes beyond doubt: the target comes at us, whatever the window of the
+        # fit held before we stopped. Judged FLEE_HORIZON_S ahead, not horizon_s: a flee may have
+        # to find its direction, and a wrong first one closes at our speed plus the target's.
+        still = math.hypot(*own_velocity) < STILL_SPEED
+        run_into = (still and closing_3d > STILL_RATE_SIGMAS * rate_sigma
+                    and closing_3d > max(0.0, measured - self.min_standoff) / FLEE_HORIZON_S)
+        if closing_3d > allowed_3d + RATE_SIGMAS * rate_sigma or run_into:
             v, limited = (0.0, 0.0), "measured range"
             explained = False
-            # still, and it closes beyond doubt: the target comes at us, whatever the window of
-            # the fit held before we stopped
-            still = math.hypot(*own_velocity) < STILL_SPEED
-            run_into = still and closing_3d > STILL_RATE_SIGMAS * rate_sigma
             if rough:
                 un, ue = dn / dh, de / dh
                 tv = target_velocity if all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
@@ -238,10 +255,12 @@ class RangeClearance:
                 # known to 1 sigma (above), else along the best one there is (_flee_direction),
                 # and from now on let the flee's own ranges judge it (_fleeing).
                 if v == (0.0, 0.0):
-                    un, ue = self._flee_direction(dn, de, dh, agrees, mean_own)
+                    un, ue = self._flee_direction(now, dn, de, dh,
+                                                  agrees and now >= self._distrust_until, mean_own)
                     v = (un * command_speed, ue * command_speed)
                 direction = (v[0] / command_speed, v[1] / command_speed)
-                self._flee = _Flee(direction, now, self._still_closing(sigma), started=now)
+                self._flee = _Flee(direction, now, self._still_closing(sigma), started=now,
+                                   start_measured=measured)
             if not explained and not still:
                 self._distrust_until = now + DISTRUST_S  # we moved, and it closed unforeseen
         if limited is None:
@@ -251,16 +270,19 @@ class RangeClearance:
             v = (v[0] * command_speed / speed, v[1] * command_speed / speed)
         return Clearance(v, limited)
 
-    def _flee_direction(self, dn: float, de: float, dh: float, agrees: bool,
+    def _flee_direction(self, now: float, dn: float, de: float, dh: float, usable: bool,
                         mean_own: tuple[float, float]) -> tuple[float, float]:
         """A unit direction to flee along with no sharp estimate: away from the estimate while it
-        agrees with the range (a blurred direction is still better than none), else against our
-        mean velocity of the fit's window (we came from there, and it was not closing then), else
+        agrees with the range and is not distrusted (a blurred direction is still better than
+        none), else the last flee that ended clear (it opened the range), else against our mean
+        velocity of the fit's window (we came from there, and it was not closing then), else
         north; the flee's ranges correct a wrong one."""
-        if agrees and dh > 0.0:
+        if usable and dh > 0.0:
             return dn / dh, de / dh
+        if self._cleared is not None and now - self._cleared[1] <= FLEE_MEMORY_S:
+            return self._cleared[0]
         speed = math.hypot(*mean_own)
-        if speed > 0.0:
+        if speed >= STILL_SPEED / 2:  # below that, the mean of a hover is noise
             return -mean_own[0] / speed, -mean_own[1] / speed
         return 1.0, 0.0
 
@@ -278,7 +300,7 @@ class RangeClearance:
     def _fleeing(self, now: float, measured: float, sigma: float,
                  own_velocity: tuple[float, float]) -> tuple[float, float] | None:
         """The unit velocity of the flee in progress ((0, 0) while it stops to turn), or None when
-        there is none or it ended (clear of the standoff by FLEE_CLEAR_M, or FLEE_MAX_S on).
+        there is none or it ended (FLEE_CLEAR_M beyond its start and the standoff, or FLEE_MAX_S on).
 
         The ranges since the flee took its current direction are fitted; closing faster than the
         target closed on us while we were still (_still_closing) means the direction has a part
@@ -287,11 +309,15 @@ class RangeClearance:
         f = self._flee
         if f is None:
             return None
-        if measured - self.min_standoff >= FLEE_CLEAR_M or now - f.started >= FLEE_MAX_S or now < f.since:
+        if measured >= max(self.min_standoff, f.start_measured) + FLEE_CLEAR_M:
+            self._flee = None
+            self._cleared = (f.direction, now)
+            return None
+        if now - f.started >= FLEE_MAX_S:
             self._flee = None
             return None
         if f.stopping:
-            if math.hypot(*own_velocity) >= STILL_SPEED:
+            if math.hypot(*own_velocity) >= STILL_SPEED and now - f.since < FLEE_STOP_MAX_S:
                 return 0.0, 0.0
             self._flee = f = dataclasses.replace(f, since=now, stopping=False)  # judged from here
             return f.direction
@@ -301,6 +327,8 @@ class RangeClearance:
             c, s = math.cos(a), math.sin(a)
             d = (f.direction[0] * c - f.direction[1] * s, f.direction[0] * s + f.direction[1] * c)
             self._flee = dataclasses.replace(f, direction=d, since=now, turns=f.turns + 1, stopping=True)
+            # if the direction was the estimate's, the estimate is wrong: not after the flee either
+            self._distrust_until = max(self._distrust_until, f.started + FLEE_MAX_S + DISTRUST_S)
             return 0.0, 0.0
         return f.direction
 
@@ -308,12 +336,14 @@ class RangeClearance:
 @dataclass(frozen=True, slots=True)
 class _Flee:
     """A flee from a still observer: its unit direction, since when it is flown (the ranges that
-    judge it), the target's closing rate while we were still, the turns made so far, when the flee
-    began, and whether it is stopping to turn."""
+    judge it; while stopping, since when it stops), the target's closing rate while we were still,
+    when the flee began and the measured distance then, the turns made so far, and whether it is
+    stopping to turn."""
 
     direction: tuple[float, float]
     since: float
     closing_still: float
     started: float
+    start_measured: float
     turns: int = 0
     stopping: bool = False
