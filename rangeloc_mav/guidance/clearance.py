@@ -14,9 +14,10 @@ inside the slow-down zone, if the ranges of the last RATE_WINDOW_S close faster 
 whole velocity is scaled down by the ratio (the range rate is linear in the observer's velocity),
 to a stop at the standoff, whatever the estimate says.
 
-A still observer that the ranges close on beyond doubt is being run into: it flees, at the
-commanded speed, along the estimate's direction when that is known, else along the best guess
-there is; and the flee's own ranges judge it. Closing faster than while still means the direction
+A still observer that the ranges close on beyond doubt, the standoff less than FLEE_HORIZON_S
+away at that rate, is being run into: it flees, at the strategy's speed, along the estimate's
+direction when that is known, else along the best guess there is; and the flee's own ranges judge
+it. Closing faster than while still means the direction
 has a part toward the target: it turns (FLEE_TURNS), and the estimate's direction is distrusted.
 It ends FLEE_CLEAR_M beyond where it began (and beyond the standoff), or after FLEE_MAX_S, when the
 rule judges afresh; a flee that ended clear is where the next one goes.
@@ -52,7 +53,11 @@ FLEE_HORIZON_S = 3.0
 # beyond the start, as a fast target starts a flee well outside the standoff (ended at the standoff
 # alone, it lasted one step, and the next flee went back along it)
 FLEE_CLEAR_M = 2.0
-FLEE_STOP_MAX_S = 1.0  # s a flee waits to be still before it turns anyway (a lagging vehicle)
+# s a flee stops before it turns, at most: a lagging vehicle (a real one) decelerates as fast toward
+# the new direction as toward zero, and each tenth of a second of waiting is a metre closer. A
+# wrong flee straight at a 5 m/s walker came within 0.4 m with 1 s of waiting and a 0.3 s velocity
+# lag, 2.1 m with 0.3 s (an ideal vehicle stops in a step and never waits)
+FLEE_STOP_MAX_S = 0.3
 FLEE_MEMORY_S = 5.0  # s a flee that ended clear is the direction of the next one
 # A flee whose own ranges close faster than they did while still turned toward the target: the
 # next direction is the flee's turned by these (rad) in turn. One of four at right angles always
