@@ -10,6 +10,7 @@ import pytest
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.evaluation.walk_in import fly_walk_in
 from rangeloc_mav.guidance.clearance import FLEE_CLEAR_M, FLEE_MAX_S, RangeClearance, limit_standoff
 from rangeloc_mav.guidance.law import HeadingDecision
 from rangeloc_mav.localiser import Command, Localiser, OwnState
@@ -118,33 +119,6 @@ def test_a_flee_that_ran_into_nothing_ends_after_its_time() -> None:
     assert out.velocity != pytest.approx((8.0, 0.0))
 
 
-def fly_at_a_still_observer(rule: RangeClearance, speed: float, lag_s: float,
-                            approach: float = 0.0, seconds: float = 8.0) -> tuple[float, int]:
-    """A target walking at `speed` straight at a hovering observer 14 m away, from bearing
-    `approach` (rad; 0: from the south, so north, the no-information flee, is right), the estimate
-    42 m off (no direction). The observer hovers until the rule flees, then flies the rule's
-    velocity through a first-order lag `lag_s`. Returns the closest true range and the flees."""
-    dt, tgt = 0.1, np.array([-14.0 * math.cos(approach), -14.0 * math.sin(approach)])
-    tv = -tgt / 14.0 * speed
-    obs, ov = np.zeros(2), np.zeros(2)
-    closest, flees, seen, fled = math.inf, 0, None, False
-    for k in range(int(seconds / dt)):
-        r = float(np.hypot(*(obs - tgt)))
-        closest = min(closest, r)
-        rule.observe(k * dt, r, (float(ov[0]), float(ov[1])))
-        here = (float(obs[0]), float(obs[1]))
-        out = rule.apply((0.0, 8.0), here, (here[0] + 30.0, here[1] + 30.0), 0.0, 0.5, 1.0,
-                         own_velocity=(float(ov[0]), float(ov[1])))
-        f = rule._flee
-        if f is not None and (seen is None or f.started != seen):
-            flees, seen = flees + 1, f.started
-        fled = fled or f is not None
-        v = np.array(out.velocity) if fled else np.zeros(2)
-        ov = ov + (1.0 if lag_s <= 0 else min(1.0, dt / lag_s)) * (v - ov)
-        obs, tgt = obs + ov * dt, tgt + tv * dt
-    return closest, flees
-
-
 @pytest.mark.parametrize("speed", [1.0, 3.0, 5.0])
 @pytest.mark.parametrize("lag_s", [0.0, 0.3])
 def test_a_fast_walker_is_fled_until_clear_of_where_the_flee_began(speed: float, lag_s: float) -> None:
@@ -153,9 +127,9 @@ def test_a_fast_walker_is_fled_until_clear_of_where_the_flee_began(speed: float,
     our last motion: back toward the target) followed, and it came within 2.3 / 1.9 m (3 m/s,
     ideal / 0.3 s lag) and 1.0 / 0.0 m (5 m/s). It now ends FLEE_CLEAR_M beyond where it began,
     in one flee; a still observer also judges the closing FLEE_HORIZON_S ahead (1 m/s: 6.5 m)."""
-    closest, flees = fly_at_a_still_observer(RangeClearance(5.0), speed, lag_s)
-    assert flees == 1
-    assert closest >= 8.0, closest
+    flight = fly_walk_in(speed, lag_s)
+    assert flight.flees == 1
+    assert flight.closest_m >= 8.0, flight
 
 
 def test_a_flee_the_wrong_way_is_turned_in_time_by_an_ideal_vehicle() -> None:
@@ -163,8 +137,8 @@ def test_a_flee_the_wrong_way_is_turned_in_time_by_an_ideal_vehicle() -> None:
     ranges say so within half a second and it turns round. From the side it is a glancing pass. The
     worst of these with a lagging vehicle is in docs/guidance.md (what the rule does not guarantee)."""
     for approach in (math.pi, 0.75 * math.pi, 0.5 * math.pi):
-        closest, _ = fly_at_a_still_observer(RangeClearance(5.0), 3.0, 0.0, approach)
-        assert closest >= 5.5, (approach, closest)
+        flight = fly_walk_in(3.0, 0.0, approach)
+        assert flight.closest_m >= 5.5, (approach, flight)
 
 
 def test_a_flee_does_not_follow_an_estimate_the_ranges_just_contradicted() -> None:
@@ -178,7 +152,7 @@ def test_a_flee_does_not_follow_an_estimate_the_ranges_just_contradicted() -> No
     assert out.velocity == pytest.approx((0.0, 0.0))  # stopped: unforeseen
     r = walk_in(rule, 0.5, r - 0.5, 1.0, 6)  # still; the target walks in at 1 m/s
     out = rule.apply((-8.0, 0.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0)
-    assert rule._flee is not None
+    assert rule.flee_started is not None
     assert out.velocity[0] > 0.0, out.velocity  # north: away from where we were flying
 
 
@@ -199,7 +173,7 @@ def test_an_estimate_that_sent_a_flee_the_wrong_way_is_distrusted_after_it() -> 
     assert out.velocity == pytest.approx((8.0, 0.0))  # turned round: north
     r = walk_in(rule, 2.6, r - 0.2, -6.5, 15, own=(8.0, 0.0))  # opening, to 12.1 m
     out = rule.apply((-8.0, 0.0), (0.0, 0.0), (r, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
-    assert rule._flee is None  # ended clear
+    assert rule.flee_started is None  # ended clear
     # the strategy now flies south, away from the estimate: with the estimate trusted nothing would
     # limit that; distrusted, the speed is capped as for an unknown direction
     assert out.limited is not None and math.hypot(*out.velocity) < 8.0 - 1.0, out
@@ -215,10 +189,10 @@ def test_a_flee_that_ended_clear_is_where_the_next_one_goes() -> None:
     assert first.velocity == pytest.approx((8.0, 0.0))
     r = walk_in(rule, 1.0, r + 0.3, -5.5, 10, own=(8.0, 0.0))  # north opens: ... 11.5 m
     rule.apply((0.0, 8.0), (8.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0, own_velocity=(8.0, 0.0))
-    assert rule._flee is None  # ended clear
+    assert rule.flee_started is None  # ended clear
     walk_in(rule, 2.0, r - 0.3, 3.0, 10)  # stopped; it walks in again at 3 m/s
     out = rule.apply((0.0, 8.0), (8.0, 0.0), (-20.0, 0.0), 0.0, 0.5, 1.0)
-    assert rule._flee is not None and out.velocity == pytest.approx((8.0, 0.0))
+    assert rule.flee_started is not None and out.velocity == pytest.approx((8.0, 0.0))
 
 
 def test_with_no_estimate_the_kept_command_flees_at_the_strategy_speed() -> None:

@@ -123,6 +123,11 @@ class RangeClearance:
         self._flee: _Flee | None = None  # a flee from a still observer, in progress
         self._cleared: tuple[tuple[float, float], float] | None = None  # last flee that ended clear, when
 
+    @property
+    def flee_started(self) -> float | None:
+        """When the flee in progress began (s, on the ranges' clock); None when there is none."""
+        return None if self._flee is None else self._flee.started
+
     def reset(self) -> None:
         self._ranges.clear()
         self._distrust_until = -math.inf
