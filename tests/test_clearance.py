@@ -108,6 +108,28 @@ def test_a_target_walking_at_a_still_observer_with_no_direction_is_fled_and_judg
     assert out.velocity != pytest.approx((-8.0, 0.0))  # ended: the rule judges afresh
 
 
+def test_a_flee_that_closes_every_way_turns_round_then_across_then_back() -> None:
+    """Each direction the flee takes closes faster than the target did while we were still: stop,
+    then turn by pi, pi/2, pi (north, south, west, east). Out of turns, the last one is flown."""
+    rule = RangeClearance(5.0)
+    sigma = 0.1
+    r = walk_in(rule, 0.0, 12.5, 2.5, 10)  # still: 10.25 m at 0.9 s
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, sigma, 1.0)
+    flown, t = [out.velocity], 1.0
+    for _ in range(3):
+        r = walk_in(rule, t, r - 0.25, 5.0, 4, own=flown[-1])  # this way closes too
+        out = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, sigma, 1.0, own_velocity=flown[-1])
+        assert out.velocity == pytest.approx((0.0, 0.0))  # stop to turn
+        r -= 0.5
+        rule.observe(t + 0.4, r, (0.0, 0.0))
+        flown.append(rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, sigma, 1.0).velocity)
+        t += 0.5
+    assert [tuple(np.round(v, 9) + 0.0) for v in flown] == [(8.0, 0.0), (-8.0, 0.0), (0.0, -8.0), (0.0, 8.0)]
+    walk_in(rule, t, r - 0.25, 5.0, 4, own=flown[-1])
+    out = rule.apply((0.0, 8.0), (0.0, 0.0), (-20.0, 0.0), 0.0, sigma, 1.0, own_velocity=flown[-1])
+    assert out.velocity == pytest.approx((0.0, 8.0))
+
+
 def test_a_flee_that_ran_into_nothing_ends_after_its_time() -> None:
     rule = RangeClearance(5.0)
     walk_in(rule, 0.0, 8.5, 2.5, 10)
