@@ -55,7 +55,7 @@ class Command:
 @dataclass(frozen=True)
 class ObserverLimits:
     max_speed: float = 20.0  # m/s, horizontal
-    max_turn_rate: float = 1.0  # rad/s, on the course (direction of the horizontal velocity)
+    max_turn_rate: float = 1.0  # rad/s, on the course at max_speed (faster when slower: step 3)
     velocity_time_constant: float = 0.0  # s, first-order response of the velocity; 0 = ideal
     yaw_time_constant: float = 0.0  # s, first-order response of the yaw; 0 = ideal
     max_yaw_rate: float = math.inf  # rad/s
@@ -64,7 +64,8 @@ class ObserverLimits:
 
 @dataclass
 class Observer:
-    """The own vehicle: a kinematic point with course-rate and speed limits (paper Eq. 1).
+    """The own vehicle: a kinematic point with course-rate and speed limits (paper Eq. 1); the
+    course-rate limit is a lateral acceleration, max_turn_rate x max_speed.
 
     With both time constants 0 and a command within the limits, one step is exactly
     p += V dt [cos h, sin h] with the commanded velocity.
@@ -100,12 +101,15 @@ class Observer:
         a = _alpha(dt, lim.velocity_time_constant)
         vn = self.vn + a * (cvn - self.vn)
         ve = self.ve + a * (cve - self.ve)
-        # 3. turn-rate limit on the course, keeping the new speed
+        # 3. turn-rate limit on the course, keeping the new speed. The limit is a lateral
+        #    acceleration, max_turn_rate at max_speed: slower, the course turns faster (a
+        #    multicopter at 1 m/s changes direction as hard as it can accelerate; held at
+        #    max_turn_rate, one with a velocity lag could not flee sideways after a stop)
         speed = math.hypot(vn, ve)
         if speed > _COURSE_FREE_SPEED:
             course = math.atan2(ve, vn)
             if self.speed > _COURSE_FREE_SPEED:
-                max_turn = lim.max_turn_rate * dt
+                max_turn = lim.max_turn_rate * dt * max(1.0, lim.max_speed / self.speed)
                 turn = wrap_pi(course - self.course)
                 if abs(turn) > max_turn:
                     course = self.course + math.copysign(max_turn, turn)

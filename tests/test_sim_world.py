@@ -56,6 +56,25 @@ def test_speed_and_turn_rate_limits_hold() -> None:
     assert abs(wrap_pi(obs.course - math.atan2(1.0, -30.0))) < 0.7
 
 
+def test_the_turn_limit_is_a_lateral_acceleration() -> None:
+    """max_turn_rate holds at max_speed; at a quarter of it the course turns four times as fast
+    (the same lateral acceleration, 0.5 rad/s x 8 m/s), and a slow lagging vehicle can flee
+    sideways: after a stop to 0.5 m/s with a 0.5 s lag, a command at right angles is flown within
+    20 degrees after 0.5 s (held at 0.5 rad/s it turned 14 degrees and flew north-east)."""
+    obs = Observer(vn=2.0, limits=ObserverLimits(max_speed=8.0, max_turn_rate=0.5))
+    obs.step(0.1, Command(0.0, 2.0))  # a right angle at 2 m/s
+    assert obs.course == pytest.approx(0.5 * 4 * 0.1)
+    obs = Observer(vn=8.0, limits=ObserverLimits(max_speed=8.0, max_turn_rate=0.5))
+    obs.step(0.1, Command(0.0, 8.0))
+    assert obs.course == pytest.approx(0.05)
+    lagging = ObserverLimits(max_speed=8.0, max_turn_rate=0.5, velocity_time_constant=0.5)
+    obs = Observer(vn=0.5, limits=lagging)
+    for _ in range(5):
+        obs.step(0.1, Command(0.0, 8.0))
+    assert abs(wrap_pi(obs.course - math.pi / 2)) < math.radians(20)
+    assert obs.speed > 2.0
+
+
 def test_velocity_time_constant_63_percent() -> None:
     tau, dt = 0.5, 0.01
     obs = Observer(limits=ObserverLimits(max_speed=20.0, velocity_time_constant=tau))
