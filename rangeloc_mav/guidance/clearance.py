@@ -18,8 +18,9 @@ A still observer that the ranges close on beyond doubt, the standoff less than F
 away at that rate, is being run into: it flees, at the strategy's speed, along the estimate's
 direction when that is known, else along the best guess there is; and the flee's own ranges judge
 it. Closing faster than while still means the direction has a part toward the target: it turns
-(FLEE_TURNS), and the estimate's direction is distrusted. It ends FLEE_CLEAR_M beyond where it began (and beyond the standoff), or after FLEE_MAX_S, when the
-rule judges afresh; a flee that ended clear is where the next one goes.
+(FLEE_TURNS), and the estimate's direction is distrusted. It ends FLEE_CLEAR_M beyond where it
+began (and beyond the standoff), or after FLEE_MAX_S, when the rule judges afresh; a flee that
+ended clear is where the next one goes.
 """
 
 from __future__ import annotations
