@@ -183,7 +183,9 @@ def apply_override(data: dict[str, Any], item: str) -> None:
 
 @dataclass(frozen=True)
 class InitConfig:
-    """How the estimator starts. `prior`: from position +- position_sigma; `ring`: from ranges alone."""
+    """How the estimator starts. `prior`: from position +- position_sigma (one EKF, or a bank along the
+    first range ring when the prior is wide for its distance: estimation/initiator.py); `ring`: from
+    ranges alone."""
 
     mode: Literal["prior", "ring"] = "ring"  # prior: from position +- position_sigma; ring: ranges alone
     position: tuple[float, float] | None = None  # m, NED; required for prior (the scenario may supply it)

@@ -140,10 +140,12 @@ def test_closed_loop_band_holds_turn_limit_and_few_switches() -> None:
 
 
 def test_slow_observer_band_beats_the_paper_law() -> None:
-    """The issue's failure: the paper's law loses the target, the band does not."""
+    """The issue's failure: the paper's law is slow to find the target, the band is not. On these 20
+    runs the law's RMSE at 20 s is 13.7 m against band's 3.0 m. (Before the prior bank,
+    initiator.prior_arc, the law also lost some runs for good: 18 m at 60 s over 100 runs; now
+    0.85 m at 60 s on these 20.)"""
     scn = load_scenario(SLOW)
-    # 20 runs: the law loses some of them (a few runs in 100 with the band), and RMSE counts them
     band = run_monte_carlo(scn, "band", runs=20, seed=0)
     law = run_monte_carlo(scn, "analytic", runs=20, seed=0)
     assert band.rmse_at(30.0) < 5.0 and band.rmse_at(60.0) < 3.0
-    assert law.rmse_at(60.0) > 3.0 * max(band.rmse_at(60.0), 1.0)
+    assert law.rmse_at(20.0) > 3.0 * band.rmse_at(20.0)

@@ -132,8 +132,10 @@ def test_gated_update_leaves_state_and_health_detects_problems() -> None:
 
 def _started_tracker() -> TargetTracker:
     # converged_radius 5 m: the 40 m circle about the target holds the position sigma at 3.6-3.9 m,
-    # and only a filter that has been converged for inflate_min_track s is inflated (not restarted)
-    cfg = prior_config((0.0, 0.0), 5.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0, converged_radius=5.0)
+    # and only a filter that has been converged for inflate_min_track s is inflated (not restarted);
+    # a 2 m prior at 40 m is one EKF from the start (initiator.prior_is_nonlinear (A0): 6^2 < 2 x 40 x 1)
+    cfg = prior_config((0.0, 0.0), 2.0, (0.0, 0.0), 1.0, min_range=1.0, max_range=500.0,
+                       converged_radius=5.0)
     tr = TargetTracker(cfg)
     assert tr.process(RangeMeasurement(0.0, 40.0), (40.0, 0.0, 0.0)).accepted
     return tr
@@ -308,6 +310,7 @@ def test_outlier_burst_goes_back_to_the_kept_track(revert: int) -> None:
         assert err > 2.0, (err, e.position_sigma_m)  # the baseline really is worse
 
 
+@pytest.mark.usefixtures("single_ekf_prior")
 @pytest.mark.parametrize(("window", "limit"), [(5.0, 0.05), (0.0, None)])
 def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | None) -> None:
     """Noise-free ranges from a 40 m circle, prior 10 m off with sigma 10 m at a 50 m range: the batch
@@ -327,6 +330,7 @@ def test_batch_start_relinearises_a_poor_prior(window: float, limit: float | Non
         assert err < limit
 
 
+@pytest.mark.usefixtures("single_ekf_prior")
 @pytest.mark.parametrize("cold_start", [True, False])
 def test_batch_start_leaves_a_wrong_mode_for_the_prior_means(cold_start: bool,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
@@ -336,7 +340,8 @@ def test_batch_start_leaves_a_wrong_mode_for_the_prior_means(cold_start: bool,
     finds from the prior mean); the monitor restarted the filter from a ring at 4.6 s and the ring
     bank was still 5-10 m off after 10 s. Solving from the prior mean as well and keeping the lower
     cost (StartBatch.COLD_START_MARGIN) leaves the wrong mode at 2.4 s: no restart, 0.4 m at 3 s, below
-    2 m from 5 s."""
+    2 m from 5 s. (paper.yaml's prior now starts a prior bank, initiator.prior_arc; this pins the
+    batch start of a single EKF, which a narrower prior still gets.)"""
     from rangeloc_sim.scenario import load_scenario
 
     from rangeloc_mav.estimation.batch import StartBatch
@@ -354,6 +359,7 @@ def test_batch_start_leaves_a_wrong_mode_for_the_prior_means(cold_start: bool,
         assert rec.reinitialisations >= 1 and late > 20.0  # the baseline really is worse
 
 
+@pytest.mark.usefixtures("single_ekf_prior")
 @pytest.mark.parametrize("upper_bound", [True, False])
 def test_a_low_reading_of_the_learned_noise_does_not_restart_a_good_track(
         upper_bound: bool, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -361,7 +367,9 @@ def test_a_low_reading_of_the_learned_noise_does_not_restart_a_good_track(
     seed 5, run 148): the learned sigma reads 1.44-1.57 m from 5 s to 8 s (49-79 triplets, a 1.8-sigma
     low draw), every NIS is inflated by (2 / 1.5)^2 and, judged against the point estimate, the window
     mean reaches 3.4 at 8 s: the monitor restarted a track that was 1.0 m off, and the ring was 127 m
-    off at 10 s. Judged against the estimate's upper 2-sigma bound (noise.py (N5)) it does not."""
+    off at 10 s. Judged against the estimate's upper 2-sigma bound (noise.py (N5)) it does not. (The
+    monitor watches a single EKF; paper.yaml's prior now starts a prior bank, so the run is flown with
+    the single EKF start a narrower prior gets.)"""
     from rangeloc_sim.scenario import load_scenario
 
     from rangeloc_mav.estimation.noise import RangeNoiseEstimator
@@ -801,3 +809,83 @@ def test_tracker_update_is_frozen() -> None:
     u = _started_tracker().process(RangeMeasurement(0.1, 40.0), (40.0, 1.0, 0.0))
     with pytest.raises(dataclasses.FrozenInstanceError):
         u.accepted = False  # type: ignore[misc]
+
+
+# --- the prior bank (initiator.prior_is_nonlinear (A0), prior_arc (A1)-(A3)) -------------------
+
+
+def test_prior_is_a_bank_only_when_the_range_ring_curves_over_it() -> None:
+    """(A0): (3 s)^2 / (2 d) against the range noise. 15 m at 80 m (slow-observer-crossing) and 10 m
+    at 54 m (paper.yaml) are banks; 2 m at 40 m is one EKF."""
+    from rangeloc_mav.estimation.initiator import prior_is_nonlinear
+
+    def wide(sigma: float, d: float, sigma_r: float = 1.0) -> bool:
+        return prior_is_nonlinear(InitConfig(mode="prior", position=(d, 0.0), position_sigma=sigma),
+                                  (0.0, 0.0, 0.0), sigma_r)
+
+    assert wide(15.0, 80.0) and wide(10.0, 54.0)
+    assert not wide(2.0, 40.0)
+    assert wide(3.0, 40.0, 1.0) and not wide(3.0, 40.0, 2.0)  # 81 against 80 and 160: the boundary
+
+
+def test_prior_bank_spans_the_priors_disc_and_is_weighted_by_it() -> None:
+    """(A1)-(A3): the hypotheses' bearings cover exactly the 3-sigma disc's (asin(3 s / d) either
+    side), each on the range ring, the one nearest the prior's mean heaviest, with the prior's
+    velocity; inside the disc, the whole ring."""
+    from rangeloc_mav.estimation.initiator import PRIOR_ARC_HYPOTHESES, prior_arc
+
+    obs = (10.0, -5.0, 0.0)
+    init = InitConfig(mode="prior", position=(10.0 + 80.0, -5.0 + 0.0), position_sigma=15.0,
+                      velocity=(1.0, -2.0), velocity_sigma=2.0)
+    angles, _n = prior_arc(init, obs)
+    assert len(angles) == PRIOR_ARC_HYPOTHESES
+    half = math.asin(45.0 / 80.0)
+    assert min(angles) == pytest.approx(-half) and max(angles) == pytest.approx(half)
+    cfg = EstimatorConfig(init=init)
+    bank = RingBank(cfg, 78.0, 1.0, 0.0, obs, around_prior=True)
+    r = np.hypot(bank.x[:, 0] - obs[0], bank.x[:, 1] - obs[1])
+    np.testing.assert_allclose(r, 78.0, atol=1e-9)
+    np.testing.assert_allclose(bank.x[:, 2:], np.tile([1.0, -2.0], (len(bank), 1)))
+    np.testing.assert_allclose(bank.P[:, 2, 2], 4.0)
+    w = bank.weights
+    assert w.sum() == pytest.approx(1.0)
+    assert bank.best_index() == PRIOR_ARC_HYPOTHESES // 2  # the bearing of the prior's mean
+    assert w[0] == pytest.approx(w[-1]) and w[0] < 0.05 * w.max()  # 3 sigma out: exp(-4.5) ~ 0.01
+    # the estimate is the mixture's mean, not the best hypothesis: between the ring and the chord
+    x, p = bank.estimate()
+    assert x[0] - obs[0] < 78.0 and math.hypot(x[0] - bank.x[bank.best_index(), 0], x[1]) > 0.0
+    assert math.sqrt(p[0, 0] + p[1, 1]) > 5.0  # the arc's spread is in the covariance
+    inside = dataclasses.replace(init, position=(obs[0] + 30.0, obs[1]))
+    angles, n = prior_arc(inside, obs)
+    assert len(angles) == init.ring_hypotheses and n == init.ring_hypotheses
+
+
+def test_prior_bank_needs_no_turn_to_collapse() -> None:
+    """The prior tells a hypothesis from its mirror, so a prior bank collapses once it is converged,
+    without the ring's ring_min_turn (1 rad): a stationary target 60 m from an observer on a 500 m
+    circle at 10 m/s (0.1 rad of turn by 5 s), noise-free ranges, prior 15 m off. Measured: collapsed
+    at 5.2 s, 0.2 m off; the ring bank on the same ranges is still a ring at 25 s (63 m of sigma:
+    the mirror across the path)."""
+    tgt = (60.0, 0.0)
+
+    def path(t: float) -> tuple[float, float, float]:
+        return (500.0 * (1.0 - math.cos(0.02 * t)), -40.0 + 500.0 * math.sin(0.02 * t), 0.0)
+
+    modes = {}
+    for mode in ("prior", "ring"):
+        init = InitConfig(mode=mode, position=(tgt[0] + 9.0, tgt[1] + 12.0), position_sigma=15.0,
+                          velocity_sigma=0.5)
+        tr = TargetTracker(EstimatorConfig(init=init, q=1e-4, range_geometry="horizontal"))
+        for k in range(250):
+            o = path(0.1 * k)
+            u = tr.process(RangeMeasurement(0.1 * k, math.hypot(tgt[0] - o[0], tgt[1] - o[1])), o)
+            if k == 0:
+                assert tr.mode == "ring" and tr.bank.around_prior == (mode == "prior")
+            if tr.mode == "ekf":
+                break
+        modes[mode] = (tr.mode, 0.1 * k, math.hypot(u.estimate.position[0] - tgt[0],
+                                                    u.estimate.position[1] - tgt[1]))
+        assert tr.reinitialisations == 0
+    mode, t, err = modes["prior"]
+    assert mode == "ekf" and t < 10.0 and err < 1.0, modes
+    assert modes["ring"][0] == "ring", modes  # the test can fail: the ring needs its turn

@@ -7,6 +7,10 @@ observer closes on the phantom. The filter still accepts most ranges (NIS 2-16, 
 for seconds. The consistency monitor (mean NIS of the last 20 accepted ranges above 3) restarts it
 from a ring; a run of rejections from a filter that never converged restarts instead of inflating
 (run 65). Before the fix: 84 m (run 37) and 56 m (run 65) off at 15 s with a sigma of 2-5 m.
+
+That was a single EKF started from the prior. A 15 m prior 80 m out now starts a prior bank
+(initiator.prior_arc): the same runs are 2-4 m off at 10 s and never restarted. The monitor's tests
+below fly the single-EKF start (what a narrower prior gets) to pin the monitor itself.
 """
 
 from __future__ import annotations
@@ -27,6 +31,25 @@ from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
 SCENARIO = Path(__file__).resolve().parents[1] / "config" / "scenarios" / "slow-observer-crossing.yaml"
 
 
+@pytest.mark.parametrize("strategy", ["band", "plan"])
+@pytest.mark.parametrize(("run", "geometry"), [(37, "horizontal"), (65, "horizontal"), (37, "slant"),
+                                              (65, "slant")])
+def test_crossing_prior_bank_keeps_the_divergent_starts(run: int, geometry: str, strategy: str) -> None:
+    """The prior bank on the draws that sent a single EKF 56-84 m off: measured 1.8-4.2 m at 10 s and
+    0.9-2.3 m at 16 s, no re-initialisation, error within 1.3 sigma from 12 s."""
+    sc = load_scenario(SCENARIO)
+    sc = dataclasses.replace(sc, duration=16.0, sensor=dataclasses.replace(sc.sensor, geometry=geometry))
+    rec = run_closed_loop(sc, strategy, run_seed(0, run))
+    err = rec.error_m
+    sigma = np.sqrt(rec.covariance[:, 0, 0] + rec.covariance[:, 1, 1])
+    late = rec.time_s >= 12.0
+    print(f"run {run}: error at 10 s {err[100]:.2f} m, at 16 s {err[-1]:.2f} m (sigma {sigma[-1]:.2f} m)")
+    assert rec.reinitialisations == 0
+    assert err[100] < 6.0 and err[-1] < 3.5
+    assert np.max(err[late] / sigma[late]) < 2.5
+
+
+@pytest.mark.usefixtures("single_ekf_prior")
 @pytest.mark.parametrize(("run", "restarted_by", "geometry"),
                          [(37, 8.0, "horizontal"), (65, None, "horizontal"), (37, None, "slant"),
                           (65, None, "slant")])
@@ -87,6 +110,7 @@ def test_consistency_monitor_restarts_a_filter_that_fits_its_ranges_badly() -> N
     assert tr.last_reinit_reason.startswith("inconsistent: mean NIS")
 
 
+@pytest.mark.usefixtures("single_ekf_prior")
 def test_monitor_off_keeps_the_old_behaviour() -> None:
     sc = dataclasses.replace(load_scenario(SCENARIO), duration=16.0)
     from rangeloc_mav.evaluation.closed_loop import estimator_config

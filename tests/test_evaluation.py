@@ -73,15 +73,16 @@ def analytic_mc100(paper):
 GOAL_RATIO = 1.25  # the README's headline goal: analytic RMSE at 10 s <= 1.25 x PCRLB (100 runs, seed 0)
 
 
-def test_rmse_at_10s_meets_the_goal(analytic_mc100, paper) -> None:
+def test_rmse_at_10s_meets_the_goal(analytic_mc100, paper, request: pytest.FixtureRequest) -> None:
     """The README's goal, on the README's runs: analytic RMSE at 10 s <= 1.25 x PCRLB over 100 runs,
     seed 0 (`rangeloc-mav compare --runs 100 --seed 0` prints the same figure). 20 runs are not enough
     for it: on the 20 of the fixture above the ratio is about 1.3, seed-to-seed spread, not a defect.
 
     The ratio alone would let a bad strategy pass (straight flight has a huge PCRLB too), so the
     absolute figure is held to the analytic PCRLB as well, and straight flight must fail it; and the
-    goal is the estimator's (README), so a plain first-order EKF without the batch start (about 1.6x)
-    must fail it too."""
+    goal is the estimator's (README), so a plain first-order EKF started as one filter from the prior
+    without the batch start (about 1.6x; paper.yaml's prior otherwise starts a prior bank) must fail
+    it too."""
     rmse, bound = analytic_mc100.rmse_at(10.0), analytic_mc100.pcrlb_at(10.0)
     print(f"RMSE at 10 s {rmse:.3f} m, PCRLB {bound:.3f} m, ratio {rmse / bound:.3f} (goal <= {GOAL_RATIO})")
     assert analytic_mc100.pcrlb_kind == "exact"  # paper.yaml's target is truly constant-velocity
@@ -91,6 +92,7 @@ def test_rmse_at_10s_meets_the_goal(analytic_mc100, paper) -> None:
     straight = run_monte_carlo(paper, "straight", runs=5, seed=0)
     assert straight.rmse_at(10.0) > GOAL_RATIO * bound  # the test can tell a bad strategy
     plain_est = {**paper.estimator, "second_order": False, "batch_window": 0.0}
+    request.getfixturevalue("single_ekf_prior")  # from here on: the prior as one EKF
     plain = run_monte_carlo(dataclasses.replace(paper, estimator=plain_est), "analytic", runs=100, seed=0)
     assert plain.rmse_at(10.0) > GOAL_RATIO * plain.pcrlb_at(10.0)  # ... and a worse estimator
 

@@ -1,6 +1,12 @@
 """How the range-only estimator starts: from a prior, or from the first range ring alone.
 
-`prior`: one EKF at the configured position +- position_sigma (and velocity +- velocity_sigma).
+`prior`: the configured position +- position_sigma (and velocity +- velocity_sigma). One EKF when
+the range is nearly linear over the prior; otherwise (prior_is_nonlinear (A0): a 15 m prior 80 m out
+is a 90 m arc of the first range ring) a prior bank (prior_arc (A1)-(A3)): RingBank's hypotheses on
+the arc of the ring inside the prior's 3-sigma disc, weighted by the prior. A single EKF linearised at
+the prior's mean fits the ranges along one line of sight and, from a slow observer, can settle on a
+wrong linearisation it never leaves (slow-observer-crossing: 87-167 m off at 10 s in 3 of 100 runs,
+docs/estimator.md); the bank keeps the arc until the ranges decide it.
 
 `ring`: one range says only "the target is somewhere on this circle". A range-parameterised
 bank (cf. MATLAB's initapekf, which does the same along the range for bearings-only) puts
@@ -102,6 +108,49 @@ def velocity_split(
     return c, s, logw
 
 
+# hypotheses on the arc of a prior bank (A2): 9 over a 15 m prior 80 m out are 12 m apart, 6 m of
+# tangential sigma each. Measured with 5 / 9 / 15 (100 runs, seed 0, `plan`, RMSE at 10 / 20 s):
+# slow-observer-crossing 11.4 / 2.0, 4.3 / 1.4, 10.7 / 2.4 m; slow-observer-fleeing 8.5 / 5.7,
+# 5.9 / 2.6, 6.0 / 5.1 m; paper, stationary and slow-observer within 0.3 m of each other
+PRIOR_ARC_HYPOTHESES = 9
+
+
+def prior_is_nonlinear(init: InitConfig, observer: Geometry, range_sigma: float) -> bool:
+    """(A0): the prior start is a bank when the prior's 3-sigma offset across the line of sight
+    changes the range by more than its noise (the curvature of the range ring over the prior),
+
+        (3 s)^2 / (2 d) > sigma_r    (d the horizontal distance to the prior's mean, s its sigma)
+
+    and one EKF otherwise: its linearisation at the prior's mean is then good to within the noise."""
+    assert init.position is not None
+    d = math.hypot(init.position[0] - observer[0], init.position[1] - observer[1])
+    offset = 3.0 * init.position_sigma
+    return offset * offset > 2.0 * d * range_sigma
+
+
+def prior_arc(init: InitConfig, observer: Geometry) -> tuple[list[float], float]:
+    """The bearings of a prior bank's hypotheses and the ring count n whose spacing they have
+    (the arc spacing is 2 pi / n, as a ring of n would have):
+
+        (A1) the bearings of the prior's 3-sigma disc seen from the observer: b +- a,
+             a = asin(3 s / d) (d the distance to the prior's mean, s its sigma)
+        (A2) PRIOR_ARC_HYPOTHESES evenly over b +- a; `ring_hypotheses` around the whole ring when
+             the observer is inside the disc
+        (A3) weights N(p_i; prior mean, s^2 I) at the hypotheses' positions p_i on the ring
+             (RingBank; the range fixes where on each bearing), velocity the prior's"""
+    assert init.position is not None
+    dn, de = init.position[0] - observer[0], init.position[1] - observer[1]
+    d = math.hypot(dn, de)
+    if d <= 3.0 * init.position_sigma:
+        n = init.ring_hypotheses
+        return [2.0 * math.pi * i / n for i in range(n)], float(n)
+    k = PRIOR_ARC_HYPOTHESES
+    b = math.atan2(de, dn)
+    a = math.asin(3.0 * init.position_sigma / d)
+    step = 2.0 * a / (k - 1)
+    return [b - a + step * i for i in range(k)], 2.0 * math.pi / step
+
+
 class PathSpread:
     """RMS distance of observer positions from their best-fit line, in O(1) per point.
 
@@ -173,21 +222,28 @@ class RingBank:
 
     def __init__(
         self, config: EstimatorConfig, range_m: float, sigma: float, time_s: float,
-        observer: Geometry,
+        observer: Geometry, around_prior: bool = False,
     ) -> None:
         init = config.init
-        n = init.ring_hypotheses
         radius, sigma_radial = ring_radius(range_m, sigma, observer[2])  # (R5): horizontal
+        if around_prior:  # (A1)-(A3): the arc of the ring inside the prior
+            angles, n = prior_arc(init, observer)
+            sigma_v = init.velocity_sigma
+            velocity = init.velocity
+        else:
+            n = init.ring_hypotheses
+            angles = [2.0 * math.pi * i / n for i in range(n)]
+            sigma_v = init.ring_velocity_sigma
+            velocity = (0.0, 0.0)
         sigma_t = init.ring_spacing_sigma * 2.0 * math.pi * radius / n  # tangential, m
-        sigma_v = init.ring_velocity_sigma
-        x = np.zeros((n, 4))
-        p = np.zeros((n, 4, 4))
-        for i in range(n):  # once per start; written as RangeEKF hypotheses were, to the last bit
-            th = 2.0 * math.pi * i / n
+        x = np.zeros((len(angles), 4))
+        p = np.zeros((len(angles), 4, 4))
+        for i, th in enumerate(angles):  # once per start; as RangeEKF hypotheses were, to the last bit
             u = np.array([math.cos(th), math.sin(th)])  # observer -> hypothesis
             t = np.array([-u[1], u[0]])
             p[i, :2, :2] = sigma_radial**2 * np.outer(u, u) + sigma_t**2 * np.outer(t, t)
             x[i, :2] = observer[0] + radius * u[0], observer[1] + radius * u[1]
+        x[:, 2], x[:, 3] = velocity
         p[:, 2, 2] = p[:, 3, 3] = sigma_v**2  # split once the observer moves (split_velocity)
         self.x = x
         self.P = p
@@ -196,7 +252,14 @@ class RingBank:
         self.q = float(config.q)
         self.iterations = int(config.iterations)
         self._second_order = config.second_order
-        self.logw = np.full(n, -math.log(n))
+        if around_prior:  # (A3)
+            assert init.position is not None
+            d2 = (x[:, 0] - init.position[0]) ** 2 + (x[:, 1] - init.position[1]) ** 2
+            logw = -0.5 * d2 / init.position_sigma**2
+            logw -= logw.max()
+            self.logw = logw - math.log(np.exp(logw).sum())
+        else:
+            self.logw = np.full(n, -math.log(n))
         self.time_s = float(time_s)
         self.path = PathSpread((observer[0], observer[1]))
         self.path.add((observer[0], observer[1]))
@@ -208,8 +271,10 @@ class RingBank:
         self._moved = False  # latched by left_hover: the observer has left where the bank started
         self._prune = math.log(init.ring_prune_weight)
         self._collapse = init.ring_collapse_weight
-        self._min_dev = init.ring_min_path_deviation
-        self._min_turn = init.ring_min_turn
+        # the prior tells a hypothesis from its mirror: no turn is needed before a collapse
+        self.around_prior = around_prior
+        self._min_dev = 0.0 if around_prior else init.ring_min_path_deviation
+        self._min_turn = 0.0 if around_prior else init.ring_min_turn
         self._converged_radius = config.converged_radius
         self._health: tuple[np.ndarray, float, str | None] | None = None
 
@@ -507,14 +572,15 @@ class RingBank:
         return best
 
     def estimate(self, time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(x, P): the best hypothesis, and the mixture's covariance about it (includes the spread
-        of the other modes), optionally predicted to time_s without changing the bank."""
+        """(x, P): the best hypothesis (a ring's; the mixture's mean for a prior bank, whose prior
+        has told the mirrors apart), and the mixture's covariance about it (includes the spread of
+        the other modes), optionally predicted to time_s without changing the bank."""
         w = self.weights
         if time_s is None or time_s <= self.time_s:
             xs, ps = self.x, self.P
         else:
             xs, ps = self._predicted(time_s)
-        xb = xs[self.best_index()]
+        xb = w @ xs if self.around_prior else xs[self.best_index()]
         d = xs - xb
         p = np.einsum("i,ijk->jk", w, ps) + (d.T * w) @ d
         return xb.copy(), 0.5 * (p + p.T)

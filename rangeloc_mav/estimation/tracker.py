@@ -1,5 +1,8 @@
 """TargetTracker: the one estimator component the localiser uses.
 
+A start is a ring bank (no prior, or a prior that is wide for its distance: initiator.py) or one
+EKF (a prior over which the range is nearly linear), and one EKF once the bank collapses.
+
 Per range: sanity check -> (start | re-start) -> predict -> NIS gate -> update -> health check.
 Pure and synchronous: time comes in with the data, nothing here reads a clock or does I/O.
 
@@ -46,7 +49,7 @@ from rangeloc_mav.config import EstimatorConfig
 from rangeloc_mav.estimation.batch import StartBatch
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, transition
 from rangeloc_mav.estimation.estimate import Estimate
-from rangeloc_mav.estimation.initiator import RingBank, prior_filter
+from rangeloc_mav.estimation.initiator import RingBank, prior_filter, prior_is_nonlinear
 from rangeloc_mav.estimation.measurements import RangeMeasurement, Rejection, check_range
 from rangeloc_mav.estimation.noise import RangeNoiseEstimator
 from rangeloc_mav.estimation.range_model import Geometry, geometry, range_sigma, slant_range
@@ -73,7 +76,7 @@ class TrackerUpdate:
 
 
 class TargetTracker:
-    """Range-only target tracker: a ring bank or prior EKF at the start, one EKF afterwards."""
+    """Range-only target tracker: a bank (ring or prior) or a prior EKF at the start, one EKF afterwards."""
 
     def __init__(self, config: EstimatorConfig) -> None:
         self.config = config
@@ -86,8 +89,9 @@ class TargetTracker:
         self._ekf: RangeEKF | None = None
         self._bank: RingBank | None = None
         self._batch: StartBatch | None = None
-        # the ranges the ring bank accepted in its last COLLAPSE_BATCH_S: (t, z, sigma, geometry)
-        self._ring_ranges: deque[tuple[float, float, float, Geometry]] = deque()
+        # the ranges the ring bank accepted in its last COLLAPSE_BATCH_S: (t, z, sigma, geometry,
+        # the learned noise scale sigma was computed with)
+        self._ring_ranges: deque[tuple[float, float, float, Geometry, float]] = deque()
         self._shadow: RangeEKF | None = None  # the state kept from before an inflation (see _inflate)
         self._shadow_run = 0  # ranges in a row the shadow accepted
         self._inflated_at = -math.inf
@@ -108,7 +112,7 @@ class TargetTracker:
 
     @property
     def mode(self) -> str:
-        """'empty' before the first range, 'ring' while the bank runs, 'ekf' afterwards."""
+        """'empty' before the first range, 'ring' while a bank (ring or prior) runs, 'ekf' afterwards."""
         if self._bank is not None:
             return "ring"
         return "ekf" if self._ekf is not None else "empty"
@@ -261,8 +265,9 @@ class TargetTracker:
             single = self._bank.collapsed()
             if single is not None:
                 log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", m.time_s, len(self._bank))
+                prior_started = self._bank.t0 if self._bank.around_prior else None
                 self._ekf, self._bank = single, None
-                self._relinearise_collapse(m.time_s)
+                self._relinearise_collapse(m.time_s, prior_started)
                 self._single_since = m.time_s
                 self._nis.clear()
                 self._nis_t.clear()
@@ -426,11 +431,11 @@ class TargetTracker:
 
     def _keep_ring_range(self, t: float, z: float, sigma: float, obs: Geometry) -> None:
         rr = self._ring_ranges
-        rr.append((t, z, sigma, obs))
+        rr.append((t, z, sigma, obs, self.noise.scale))
         while t - rr[0][0] > self.COLLAPSE_BATCH_S:
             rr.popleft()
 
-    def _relinearise_collapse(self, time_s: float) -> None:
+    def _relinearise_collapse(self, time_s: float, prior_started: float | None) -> None:
         """At a collapse, replace the chosen hypothesis' (x, P) by the batch MAP (estimation/batch.py)
         over the bank's ranges of the last COLLAPSE_BATCH_S, linearised at the hypothesis.
 
@@ -438,22 +443,36 @@ class TargetTracker:
         with a 10 m/s velocity sigma: the survivor carries the errors of those early linearisations
         (the real PX4 slant flight: a velocity 0.4 m/s off with a sigma of 0.36 m/s, 2-3 m of
         position error for 15 s after the collapse). Re-linearising the same ranges at the survivor
-        removes them; the prior is wide (COLLAPSE_PRIOR_SIGMA) so the hypothesis only chooses the mode."""
+        removes them; the prior is wide (COLLAPSE_PRIOR_SIGMA) so the hypothesis only chooses the mode.
+
+        A prior bank that collapses within COLLAPSE_BATCH_S of its start has every range since then:
+        the batch is the prior start's own (the configured prior, estimation/batch.py), started from
+        the survivor, and it goes on refining until `batch_window` as after a single EKF's prior
+        start. Each range is weighted with the range noise learned by now (the batch's own rule)."""
         ekf, rr = self._ekf, self._ring_ranges
         assert ekf is not None
         if len(rr) < 10:
             rr.clear()
             return
         t0 = rr[0][0]
-        x0 = transition(t0 - time_s) @ ekf.x  # the survivor's state at the window's start (CV)
-        sp, sv = self.COLLAPSE_PRIOR_SIGMA
-        batch = StartBatch(x0, np.diag([sp * sp, sp * sp, sv * sv, sv * sv]), t0)
-        for t, z, sigma, obs in rr:
-            batch.add(t, z, sigma, obs)
+        if prior_started is not None and time_s - prior_started <= self.COLLAPSE_BATCH_S:
+            # a prior bank whose window holds every range since its start: the configured prior at
+            # the start, with Gauss-Newton started from the survivor (the mode the bank chose)
+            prior = prior_filter(self.config.init, prior_started, 0.0)
+            batch = StartBatch(prior.x, prior.P, prior_started)
+            batch.xmap = transition(prior_started - time_s) @ ekf.x
+        else:
+            x0 = transition(t0 - time_s) @ ekf.x  # the survivor's state at the window's start (CV)
+            sp, sv = self.COLLAPSE_PRIOR_SIGMA
+            batch = StartBatch(x0, np.diag([sp * sp, sp * sp, sv * sv, sv * sv]), t0)
+        for t, z, sigma, obs, scale in rr:
+            batch.add(t, z, sigma, obs, scale)
         rr.clear()
-        sol = batch.solve(self.config.q, time_s)
+        sol = batch.solve(self.config.q, time_s, self.noise.scale)
         if sol is not None:
             ekf.kf.x, ekf.kf.P = sol
+            if prior_started is not None and time_s - prior_started < self.config.batch_window:
+                self._batch = batch  # as after a single EKF's prior start: _refine until batch_window
 
     def _reject(self, rejection: Rejection, count_toward_reinit: bool) -> TrackerUpdate:
         self.rejected += 1
@@ -481,7 +500,11 @@ class TargetTracker:
         self._shadow = None
         self._single_since = m.time_s
         self._converged_since = math.inf
-        if mode == "prior" and cfg.init.position is not None:
+        if mode == "prior" and cfg.init.position is not None and prior_is_nonlinear(cfg.init, obs, sigma):
+            self._ekf = None
+            self._bank = RingBank(cfg, m.range_m, sigma, m.time_s, obs, around_prior=True)
+            self._keep_ring_range(m.time_s, m.range_m, sigma, obs)  # the prior's batch starts with it
+        elif mode == "prior" and cfg.init.position is not None:
             self._bank = None
             self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order, cfg.iterations)
             if cfg.batch_window > 0.0:
