@@ -860,32 +860,33 @@ def test_prior_bank_spans_the_priors_disc_and_is_weighted_by_it() -> None:
     assert len(angles) == init.ring_hypotheses and n == init.ring_hypotheses
 
 
-def test_prior_bank_needs_no_turn_to_collapse() -> None:
-    """The prior tells a hypothesis from its mirror, so a prior bank collapses once it is converged,
-    without the ring's ring_min_turn (1 rad): a stationary target 60 m from an observer on a 500 m
-    circle at 10 m/s (0.1 rad of turn by 5 s), noise-free ranges, prior 15 m off. Measured: collapsed
-    at 5.2 s, 0.2 m off; the ring bank on the same ranges is still a ring at 25 s (63 m of sigma:
-    the mirror across the path)."""
+def test_prior_bank_uses_the_prior_and_collapses_after_the_turn() -> None:
+    """A stationary target 60 m from an observer on a 100 m circle at 10 m/s (0.1 rad/s), noise-free
+    ranges, prior 15 m off. The prior bank is within 1 m by 5 s, where a ring bank on the same ranges
+    is 81 m off (the prior's information); it collapses as a ring does, once the path has turned
+    ring_min_turn (1 rad, 10 s: a mirror across the path can lie inside the prior), at 10.1 s."""
     tgt = (60.0, 0.0)
 
     def path(t: float) -> tuple[float, float, float]:
-        return (500.0 * (1.0 - math.cos(0.02 * t)), -40.0 + 500.0 * math.sin(0.02 * t), 0.0)
+        return (100.0 * (1.0 - math.cos(0.1 * t)), -40.0 + 100.0 * math.sin(0.1 * t), 0.0)
 
-    modes = {}
+    flown = {}
     for mode in ("prior", "ring"):
         init = InitConfig(mode=mode, position=(tgt[0] + 9.0, tgt[1] + 12.0), position_sigma=15.0,
                           velocity_sigma=0.5)
         tr = TargetTracker(EstimatorConfig(init=init, q=1e-4, range_geometry="horizontal"))
-        for k in range(250):
+        errors, collapsed = [], None
+        for k in range(200):
             o = path(0.1 * k)
             u = tr.process(RangeMeasurement(0.1 * k, math.hypot(tgt[0] - o[0], tgt[1] - o[1])), o)
             if k == 0:
                 assert tr.mode == "ring" and tr.bank.around_prior == (mode == "prior")
-            if tr.mode == "ekf":
-                break
-        modes[mode] = (tr.mode, 0.1 * k, math.hypot(u.estimate.position[0] - tgt[0],
-                                                    u.estimate.position[1] - tgt[1]))
+            if collapsed is None and tr.mode == "ekf":
+                collapsed = 0.1 * k
+            errors.append(math.hypot(u.estimate.position[0] - tgt[0], u.estimate.position[1] - tgt[1]))
         assert tr.reinitialisations == 0
-    mode, t, err = modes["prior"]
-    assert mode == "ekf" and t < 10.0 and err < 1.0, modes
-    assert modes["ring"][0] == "ring", modes  # the test can fail: the ring needs its turn
+        flown[mode] = (errors[50], errors[-1], collapsed)
+    at5, final, collapsed = flown["prior"]
+    assert at5 < 1.0 and final < 0.5, flown
+    assert collapsed is not None and 9.9 <= collapsed < 12.0, flown
+    assert flown["ring"][0] > 20.0, flown  # the test can fail: without the prior, no bearing at 5 s

@@ -271,10 +271,9 @@ class RingBank:
         self._moved = False  # latched by left_hover: the observer has left where the bank started
         self._prune = math.log(init.ring_prune_weight)
         self._collapse = init.ring_collapse_weight
-        # the prior tells a hypothesis from its mirror: no turn is needed before a collapse
         self.around_prior = around_prior
-        self._min_dev = 0.0 if around_prior else init.ring_min_path_deviation
-        self._min_turn = 0.0 if around_prior else init.ring_min_turn
+        self._min_dev = init.ring_min_path_deviation
+        self._min_turn = init.ring_min_turn
         self._converged_radius = config.converged_radius
         self._health: tuple[np.ndarray, float, str | None] | None = None
 
