@@ -853,7 +853,12 @@ def test_prior_bank_spans_the_priors_disc_and_is_weighted_by_it() -> None:
     assert w[0] == pytest.approx(w[-1]) and w[0] < 0.05 * w.max()  # 3 sigma out: exp(-4.5) ~ 0.01
     # the estimate is the mixture's mean, not the best hypothesis: between the ring and the chord
     x, p = bank.estimate()
-    assert x[0] - obs[0] < 78.0 and math.hypot(x[0] - bank.x[bank.best_index(), 0], x[1]) > 0.0
+    best = bank.best_index()
+    assert x[0] - obs[0] < 78.0 and math.hypot(x[0] - bank.x[best, 0], x[1] - bank.x[best, 1]) > 0.5
+    # each hypothesis' tangential sigma is ring_spacing_sigma of the arc spacing (the ring's rule)
+    step = 2.0 * half / (PRIOR_ARC_HYPOTHESES - 1)
+    t = np.array([-math.sin(angles[best]), math.cos(angles[best])])
+    assert math.sqrt(t @ bank.P[best, :2, :2] @ t) == pytest.approx(init.ring_spacing_sigma * 78.0 * step)
     assert math.sqrt(p[0, 0] + p[1, 1]) > 5.0  # the arc's spread is in the covariance
     inside = dataclasses.replace(init, position=(obs[0] + 30.0, obs[1]))
     angles, n = prior_arc(inside, obs)
@@ -890,3 +895,54 @@ def test_prior_bank_uses_the_prior_and_collapses_after_the_turn() -> None:
     assert at5 < 1.0 and final < 0.5, flown
     assert collapsed is not None and 9.9 <= collapsed < 12.0, flown
     assert flown["ring"][0] > 20.0, flown  # the test can fail: without the prior, no bearing at 5 s
+
+
+def test_prior_bank_collapse_re_solves_the_priors_batch() -> None:
+    """A prior bank that collapses within COLLAPSE_BATCH_S of its start continues as a single EKF
+    start would: the batch over the configured prior and every range since the start (the first one
+    included), refining until batch_window, then dropped. A 15 m/s observer turning at 0.6 rad/s,
+    1 m range noise: collapsed at 3.0 s with 31 ranges, 0.8 m off."""
+    tgt = (60.0, 10.0)
+
+    def path(t: float) -> tuple[float, float, float]:
+        return (25.0 * math.sin(0.6 * t), 25.0 * (1.0 - math.cos(0.6 * t)), 0.0)
+
+    init = InitConfig(mode="prior", position=(70.0, -2.0), position_sigma=15.0, velocity_sigma=0.5)
+    tr = TargetTracker(EstimatorConfig(init=init, q=1e-4, range_geometry="horizontal"))
+    rng = np.random.default_rng(1)
+    collapsed = None
+    for k in range(70):
+        t = 0.1 * k
+        o = path(t)
+        z = math.hypot(tgt[0] - o[0], tgt[1] - o[1]) + rng.normal(0.0, 1.0)
+        u = tr.process(RangeMeasurement(t, z), o)
+        if collapsed is None and tr.mode == "ekf":
+            collapsed = t
+            batch = tr._batch  # the prior start's batch, not the ring's 5 m window about the survivor
+            assert batch is not None and batch.t0 == 0.0 and len(batch) == tr.accepted
+            np.testing.assert_allclose(batch.x0[:2], init.position)
+    assert collapsed is not None and collapsed < 5.0
+    assert tr._batch is None  # dropped after batch_window (5 s)
+    assert tr.reinitialisations == 0
+    assert math.hypot(u.estimate.position[0] - tgt[0], u.estimate.position[1] - tgt[1]) < 1.0
+
+
+def test_a_first_range_the_prior_rules_out_starts_no_prior_bank() -> None:
+    """An outlier first range (300 m; the target is 80 m out, inside the prior): its ring would put
+    every hypothesis of a prior bank where the prior says the target is not, and the good ranges
+    after it would be rejected until a ring restart (219 m off before the fix). The prior EKF's gate
+    rejects it and the single EKF tracks from the next range (0.24 m at 5 s, no restart)."""
+    tgt = (80.0, 5.0)
+
+    def path(t: float) -> tuple[float, float, float]:
+        return (30.0 * math.sin(0.3 * t), 30.0 * (1.0 - math.cos(0.3 * t)), 0.0)
+
+    init = InitConfig(mode="prior", position=(80.0, 0.0), position_sigma=15.0)
+    tr = TargetTracker(EstimatorConfig(init=init, range_geometry="horizontal"))
+    u = tr.process(RangeMeasurement(0.0, 300.0), path(0.0))
+    assert not u.accepted and tr.mode == "ekf"
+    for k in range(1, 51):
+        o = path(0.1 * k)
+        u = tr.process(RangeMeasurement(0.1 * k, math.hypot(tgt[0] - o[0], tgt[1] - o[1])), o)
+    assert tr.reinitialisations == 0
+    assert math.hypot(u.estimate.position[0] - tgt[0], u.estimate.position[1] - tgt[1]) < 1.0

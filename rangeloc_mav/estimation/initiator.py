@@ -39,8 +39,9 @@ collapses to a single EKF only when the weight near the best hypothesis reaches
 least `ring_min_path_deviation` metres (and turned by `ring_min_turn`), and the bank's estimate
 below is itself converged (position sigma under `converged_radius`; RingBank.collapsed says why).
 Until then the estimate handed out is the best hypothesis (never the weighted mean: the mean of a
-mirror pair sits on the observer's line, where the target is not), with the covariance of the
-whole mixture about that point, so the reported uncertainty includes the other modes. Flying the
+mirror pair sits on the observer's line, where the target is not; a prior bank, whose prior weighs
+the two sides differently, hands out the mean), with the covariance of the whole mixture about that
+point, so the reported uncertainty includes the other modes. Flying the
 guidance law on the best hypothesis turns the observer, and the turn is what drains the weight of
 the mirror.
 """
@@ -288,7 +289,7 @@ class RingBank:
     def reopen(self, observer: Geometry) -> None:
         """Give every hypothesis back the tangential position and the velocity uncertainty of a
         fresh ring (about the current observer; states, weights and the radial information kept):
-            P_pos += sigma_t^2 t t^T,  P_vel += ring_velocity_sigma^2 I
+            P_pos += sigma_t^2 t t^T,  P_vel += sigma_v^2 I   (the start's velocity sigma)
         sigma_t = ring_spacing_sigma x arc spacing at the hypothesis' range, t the tangent."""
         dn, de = self.x[:, 0] - observer[0], self.x[:, 1] - observer[1]
         r = np.maximum(np.hypot(dn, de), 1e-9)
@@ -571,9 +572,11 @@ class RingBank:
         return best
 
     def estimate(self, time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(x, P): the best hypothesis (a ring's; the mixture's mean for a prior bank, whose prior
-        has told the mirrors apart), and the mixture's covariance about it (includes the spread of
-        the other modes), optionally predicted to time_s without changing the bank."""
+        """(x, P): the best hypothesis for a ring (its mirror pairs weigh the same, and their mean
+        lies on the observer's line), the mixture's mean (its MMSE point) for a prior bank, whose
+        prior weighs the two sides differently; and the mixture's covariance about that point
+        (includes the spread of the other modes), optionally predicted to time_s without changing
+        the bank."""
         w = self.weights
         if time_s is None or time_s <= self.time_s:
             xs, ps = self.x, self.P

@@ -500,16 +500,21 @@ class TargetTracker:
         self._shadow = None
         self._single_since = m.time_s
         self._converged_since = math.inf
-        if mode == "prior" and cfg.init.position is not None and prior_is_nonlinear(cfg.init, obs, sigma):
-            self._ekf = None
-            self._bank = RingBank(cfg, m.range_m, sigma, m.time_s, obs, around_prior=True)
-            self._keep_ring_range(m.time_s, m.range_m, sigma, obs)  # the prior's batch starts with it
-        elif mode == "prior" and cfg.init.position is not None:
+        if mode == "prior" and cfg.init.position is not None:
             self._bank = None
             self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order, cfg.iterations)
             if cfg.batch_window > 0.0:
                 self._batch = StartBatch(self._ekf.x, self._ekf.P, m.time_s)
             ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            if ok and prior_is_nonlinear(cfg.init, obs, sigma):
+                # a range the prior allows, on a ring that curves over it: the prior bank. (A range
+                # the prior's gate rejects starts no bank: its ring would put every hypothesis
+                # where the prior says the target is not; the prior EKF rejects it, as before.)
+                self._ekf, self._batch = None, None
+                self._bank = RingBank(cfg, m.range_m, sigma, m.time_s, obs, around_prior=True)
+                self._keep_ring_range(m.time_s, m.range_m, sigma, obs)  # the prior's batch starts with it
+                self.accepted += 1
+                return TrackerUpdate(True, None, self._estimate(None), reinit)
             if ok and self._batch is not None:
                 self._refine(m, sigma, obs)
             if not ok:

@@ -111,8 +111,8 @@ def format_report(m: dict[str, float | str]) -> str:
 
 def measure_plan(runs: int = 2) -> dict[str, float]:
     """p50 / p99 us of one `plan` decision, each timed alone, on the problems that closed-loop runs
-    of paper.yaml (a prior: plan is band there) and ring-start.yaml (only the decisions while the
-    ring bank's hypotheses are planned over, the expensive ones) posed; a fresh strategy replays
+    of paper.yaml (its prior bank's 9 hypotheses, then band) and ring-start.yaml (only the decisions
+    while the ring bank's hypotheses are planned over, the expensive ones) posed; a fresh strategy replays
     each run's problems in order (band keeps state)."""
     from rangeloc_sim.scenario import load_scenario
 

@@ -25,7 +25,7 @@ ranges, its first-order stand-in):
 and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
 the mixture, or the hypotheses' weighted spread of positions,
     spread = sqrt(sum_i w_i |p_i - p_mean|^2),
-falls below SPREAD_HANDOVER_M (or there is no bank: a prior start, a collapsed bank), it is `band`
+falls below SPREAD_HANDOVER_M (or there is no bank: a one-EKF prior start, a collapsed bank), it is `band`
 (docs/band.md).
 Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses, 0.2-0.4 ms
 for the 40-120 of a ring start. That is beside the hot path: after a command has left, the Localiser

@@ -20,7 +20,7 @@ from rangeloc_mav.guidance.law import Family, HeadingDecision, decide_heading, i
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Hypotheses:
-    """The estimator's hypotheses while the start is still a ring (for `plan`): rel_pos (N, 2) =
+    """The estimator's hypotheses while the start is still a bank (for `plan`): rel_pos (N, 2) =
     observer - hypothesis (m), velocity (N, 2) m/s, weights (N,) summing to 1, height the observer's
     height above the target (m, 0 in the plane), range_sigma the range noise (m)."""
 
