@@ -632,6 +632,32 @@ def test_straight_path_keeps_the_mirror_alive() -> None:
     assert not e.converged  # the mixture covariance carries the other modes
 
 
+def test_a_bank_is_never_converged_only_the_filter_it_collapses_to() -> None:
+    """`converged` (what the service's `tracking` state waits for) needs one filter: a bank whose
+    mixture sigma is under `converged_radius` has still not ruled out the mirror its path leaves open
+    (PX4 prior flight seed 1 reported `tracking` for 4.6 s 10-13 m off, docs/real-firmware.md). The
+    straight leg above with a radius so large that every sigma is under it: not converged while the
+    bank runs; once the observer turns and the bank collapses, converged."""
+    rng = np.random.default_rng(11)
+    tgt = np.array([0.0, 40.0])
+    tr = TargetTracker(EstimatorConfig(converged_radius=1000.0))
+    obs, t = np.array([-50.0, 0.0]), 0.0
+    heading, turned = 0.0, []
+    for k in range(400):
+        t = k * DT
+        if k >= 100:  # turn towards the target's side at 0.3 rad/s, then keep circling
+            heading += 0.3 * DT
+        z = float(np.hypot(*(obs - tgt))) + rng.normal(0.0, 1.0)
+        e = tr.process(RangeMeasurement(t, z), (*obs, 0.0)).estimate
+        assert e is not None and e.position_sigma_m < 1000.0
+        if tr.mode == "ring":
+            assert not e.converged, t
+        else:
+            turned.append(e.converged)
+        obs = obs + 10.0 * DT * np.array([math.cos(heading), math.sin(heading)])
+    assert turned and all(turned[-10:])  # collapsed, and the single filter is converged
+
+
 @pytest.mark.parametrize("sigma_v", [1.0, VELOCITY_SPLIT_SIGMA, 5.0, 10.0, 20.0])
 def test_velocity_split_is_a_gaussian_sum_of_the_prior(sigma_v: float) -> None:
     """(S1)-(S2): symmetric means spaced 2 s, weights summing to 1, the sum's variance within 25% of

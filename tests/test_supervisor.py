@@ -83,8 +83,8 @@ def test_pilot_selects_mode_initialising_then_tracking() -> None:
 
 
 def test_tracking_rides_out_a_brief_loss_of_converged() -> None:
-    """A converged estimate that is not converged for a range or two (the ring bank's mixture
-    covariance spiking) stays `tracking`: no StateChange, no STATUSTEXT. Sustained for
+    """A converged estimate that is not converged for a range or two (a sigma or NIS window
+    crossing its bound) stays `tracking`: no StateChange, no STATUSTEXT. Sustained for
     TRACKING_HOLD_S it is `initialising`; a restart, or no valid estimate, leaves at once."""
     s = make()
     feed(s, 0.0, mode_ours=True, converged=True)

@@ -13,7 +13,8 @@ class Estimate:
     """Target state in local NED at `time_s` (the sender's clock).
 
     covariance is the 4x4 covariance of [north, east, v_north, v_east].
-    healthy: the filter's numbers are sane; converged: position 1-sigma below the configured radius.
+    healthy: the filter's numbers are sane; converged: one filter holds the estimate (not a bank of
+    hypotheses), its position 1-sigma is below the configured radius and its ranges fit it.
     range_sigma_m: the range noise 1-sigma the estimator uses now (learned, estimation/noise.py), m.
     """
 

@@ -161,8 +161,12 @@ class TargetTracker:
             t = time_s
         sigma2 = p[0, 0] + p[1, 1]
         healthy = healthy and bool(np.isfinite(x).all()) and sigma2 <= self.config.max_position_sigma**2
-        converged = (healthy and math.sqrt(max(sigma2, 0.0)) < self.config.converged_radius
-                     and self._consistent())
+        # A bank is never converged: its mixture covariance is over the hypotheses it has kept, not
+        # over the mirror its path has not yet ruled out, and it has no NIS window. Over seed 0 of
+        # the campaign and five shipped scenarios, 6.5-25% of a bank's sub-radius estimates lay
+        # outside their own 95% ellipse (a single EKF's: 0.1-3.6%); docs/estimator.md.
+        converged = (healthy and self._bank is None
+                     and math.sqrt(max(sigma2, 0.0)) < self.config.converged_radius and self._consistent())
         return Estimate(
             time_s=float(t),
             position=(float(x[0]), float(x[1])),

@@ -108,10 +108,12 @@ PX4_PRESTREAM_S = 1.5
 COMMAND_RETRY_S = 2.0
 # Horizontal guidance waits while the vehicle is this far below the guidance altitude.
 CLIMB_MARGIN_M = 2.0
-# A converged estimate that drops out of `converged` for less than this stays `tracking`: the ring
-# bank's mixture covariance spikes for a range or two (1.8 -> 5.3 -> 2.8 m on the demo flight), which
-# made the state (and its STATUSTEXT) flap 2-4 times per flight. Both states stream guidance, so this
-# trades at most 1 s of reporting lag for no flapping. A restart or widening leaves at once.
+# A converged estimate that drops out of `converged` for less than this stays `tracking`. Measured
+# when a ring bank could still count as converged: its mixture covariance spiked for a range or two
+# (1.8 -> 5.3 -> 2.8 m on the demo flight), and the state (and its STATUSTEXT) flapped 2-4 times per
+# flight. A bank no longer counts (docs/estimator.md "Healthy and converged"); the hold stays for a
+# single filter's sigma or NIS window crossing its bound briefly. Both states stream guidance, so
+# this trades at most 1 s of reporting lag for no flapping. A restart or widening leaves at once.
 TRACKING_HOLD_S = 1.0
 # ... and one that is still within this factor of `converged_radius` stays `tracking` (hysteresis:
 # enter below 3 m of position 1-sigma, leave above 4.5 m). Against real firmware (six flights of
