@@ -3,6 +3,7 @@ the command end to end (JSON and the figure)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from concurrent.futures import ProcessPoolExecutor
@@ -23,7 +24,7 @@ from rangeloc_mav.evaluation.campaign import (
     run_campaign,
     world_seed,
 )
-from rangeloc_mav.evaluation.closed_loop import estimator_config, guidance_config
+from rangeloc_mav.evaluation.closed_loop import estimator_config, guidance_config, run_closed_loop
 from rangeloc_mav.resources import config_file
 
 EXAMPLE = config_file("campaigns", "multicopter.yaml")
@@ -130,6 +131,29 @@ def test_fixed_values_and_the_whole_circle_by_default() -> None:
     bearings = np.array([g.target_bearing for g in geoms])
     assert bearings.min() < -2.5 and bearings.max() > 2.5  # any direction
     assert all(0 <= g.target_speed <= 3 and not g.target_parked for g in geoms)
+
+
+def test_a_hover_is_drawn_last_and_holds_the_vehicle_still() -> None:
+    """`vehicle.hover`: drawn after every other value (a spec without it keeps its geometries), the
+    vehicle starts at rest and stays where it started for that long while the estimator runs,
+    then flies guidance at its speed."""
+    base = {"vehicle": {"speed": 8, "max_turn_rate": 0.6}, "duration": 8.0}
+    plain, held = campaign_from_mapping(base), campaign_from_mapping(
+        {**base, "vehicle": {**base["vehicle"], "hover": [2, 3]}})
+    for g in range(20):
+        a, b = draw_geometry(plain, 4, g), draw_geometry(held, 4, g)
+        assert a.hover == 0.0 and 2.0 <= b.hover <= 3.0
+        assert dataclasses.replace(b, hover=0.0) == a
+    geom = draw_geometry(held, 4, 0)
+    scn = geometry_scenario(held, geom)
+    assert scn.observer.speed == 0.0 and scn.observer.max_speed == 8.0
+    rec = run_closed_loop(scn, "plan", world_seed(4, 0, 0), hover_s=geom.hover)
+    still = rec.time_s <= geom.hover - 0.1 + 1e-9
+    assert np.all(rec.observer[still] == 0.0) and not rec.commanded[still].any()
+    assert np.isfinite(rec.estimate[still, 0]).all()  # the estimator ran on the hover's ranges
+    flying = rec.time_s > geom.hover + 0.5
+    assert rec.commanded[flying].all()
+    assert np.allclose(np.hypot(*rec.observer_velocity[flying].T), 8.0, rtol=1e-6)
 
 
 def test_results_do_not_depend_on_the_executor() -> None:

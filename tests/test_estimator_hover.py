@@ -1,4 +1,5 @@
-"""The ring bank and a hovering observer (RingBank.left_hover).
+"""The ring bank and a hovering observer (RingBank.left_hover: a ring bank is started again when
+the hover ends, a prior bank reopened).
 
 The fixture is the tlog of a failing `test_target_localised_turn_limit_and_tlog[ardupilot]` flight
 (MAVSDK backend, paper geometry, seed 3, 8x): the vehicle hovers at (20, 50) for 7.3 s before the
@@ -13,7 +14,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from rangeloc_mav.config import EstimatorConfig
+import numpy as np
+import pytest
+
+from rangeloc_mav.config import EstimatorConfig, InitConfig
 from rangeloc_mav.estimation.initiator import RingBank
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.tracker import TargetTracker
@@ -40,29 +44,57 @@ def test_live_hover_start_keeps_its_track() -> None:
     assert rep.truth.tail_max_error_m < 5.0  # before: 12.4 m
 
 
-def _fly(hover_s: float, until: float) -> TargetTracker:
+def _fly(hover_s: float, until: float, creep: float = 10.0, cfg: EstimatorConfig | None = None,
+         ) -> TargetTracker:
     """Exact ranges to a target moving 3 m/s east from (40, 0); the observer sits at the origin
-    for hover_s, then flies north at 10 m/s."""
-    tr = TargetTracker(EstimatorConfig())
+    for hover_s, then flies north at `creep` m/s."""
+    tr = TargetTracker(cfg or EstimatorConfig())
     for k in range(round(until / 0.1) + 1):
         t = 0.1 * k
-        obs = (10.0 * max(t - hover_s, 0.0), 0.0)
+        obs = (creep * max(t - hover_s, 0.0), 0.0)
         tgt = (40.0, 3.0 * t)
         tr.process(RangeMeasurement(t, math.hypot(tgt[0] - obs[0], tgt[1] - obs[1])), (*obs, 0.0))
     return tr
 
 
-def test_bank_is_reopened_when_the_observer_leaves_a_hover() -> None:
+def test_ring_bank_is_started_again_when_the_observer_leaves_a_hover() -> None:
     hover = _fly(hover_s=3.0, until=3.0)
-    assert hover.bank is not None
+    assert hover.bank is not None and hover.bank.t0 == 0.0
     tr = _fly(hover_s=3.0, until=3.1)  # 3.1 s: the first range 1 m from the hover point
-    assert tr.bank is not None and tr.bank.t0 == 0.0 and tr.reinitialisations == 0  # same bank
+    bank = tr.bank
+    assert bank is not None and bank.t0 == 3.1 and bank.after_hover and tr.reinitialisations == 0
+    # a fresh ring about this range: every angle, each on the ring
+    n = EstimatorConfig().init.ring_hypotheses
+    assert len(bank) == n
+    z = math.hypot(40.0 - 1.0, 3.0 * 3.1)
+    assert np.abs(np.hypot(bank.x[:, 0] - 1.0, bank.x[:, 1]) - z).max() < 0.5
+
+
+def test_a_bank_started_after_a_hover_is_not_started_again_by_a_creep() -> None:
+    """0.5 m/s after the hover: 1 m from the new bank's start only 2 s later, past HOVER_RESTART_S.
+    That bank is not started again (it would be every 2 s); it is split, as a moving start is."""
+    tr = _fly(hover_s=3.0, until=10.0, creep=0.5)
+    bank = tr.bank
+    assert bank is not None
+    assert bank.t0 == pytest.approx(5.0) and tr.reinitialisations == 0  # the one start after the hover
+    assert bank.moved and len(bank) > EstimatorConfig().init.ring_hypotheses  # split
+
+
+def test_prior_bank_is_reopened_when_the_observer_leaves_a_hover() -> None:
+    """A prior bank's weights carry the prior, so it is reopened (the same bank, its velocity
+    covariance widened by the start's velocity sigma^2 per axis), not started again."""
+    init = InitConfig(mode="prior", position=(40.0, 5.0), position_sigma=15.0, velocity_sigma=3.0)
+    cfg = EstimatorConfig(init=init)
+    hover = _fly(hover_s=3.0, until=3.0, cfg=cfg)
+    assert hover.bank is not None and hover.bank.around_prior
+    tr = _fly(hover_s=3.0, until=3.1, cfg=cfg)
+    assert tr.bank is not None and tr.bank.t0 == 0.0 and not tr.bank.after_hover
     v_hover = hover.bank.P[:, 2, 2] + hover.bank.P[:, 3, 3]
-    v_open = tr.bank.P[:, 2, 2] + tr.bank.P[:, 3, 3]  # += 2 ring_velocity_sigma^2, then this range
-    assert v_open.min() > v_hover.max() + EstimatorConfig().init.ring_velocity_sigma**2
+    v_open = tr.bank.P[:, 2, 2] + tr.bank.P[:, 3, 3]  # += 2 velocity_sigma^2, then this range
+    assert v_open.min() > v_hover.max() + init.velocity_sigma**2
 
 
-def test_bank_of_a_moving_observer_is_not_reopened() -> None:
+def test_bank_of_a_moving_observer_is_not_started_again() -> None:
     cfg = EstimatorConfig()
     for hover_s in (0.0, RingBank.HOVER_RESTART_S - 0.3):  # moving at once; hovered < HOVER_RESTART_S
         bank = RingBank(cfg, 40.0, 1.0, 0.0, (0.0, 0.0, 0.0))
@@ -73,3 +105,29 @@ def test_bank_of_a_moving_observer_is_not_reopened() -> None:
             bank.time_s = t
             asked.append(bank.left_hover(obs))
         assert not any(asked)
+
+
+@pytest.mark.slow
+def test_hover_start_campaign_keeps_its_late_tail_small() -> None:
+    """The packaged multicopter campaign held still for its first 10-16 s (`vehicle.hover`, the PX4
+    wait on the ground and climb), `plan`, 100 geometries x 1 run, seed 3 (not one of the seeds the
+    rule was measured on). Measured on seeds 0-2, 400 runs each (docs/estimator.md "Hover starts"):
+    within 3 m at 30 s 91-96% and 0-6 runs above 10 m after 30 s when the ring bank is started
+    again, 81-83% and 26-44 runs when it was reopened. Here: 43 / 95% at 20 / 30 s and no late run;
+    reopened, 26 / 83% and 12 late runs. ~15 s on 2 cores."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    import yaml
+
+    from rangeloc_mav.evaluation.campaign import campaign_from_mapping, run_campaign
+    from rangeloc_mav.resources import config_file
+
+    data = yaml.safe_load(config_file("campaigns", "multicopter.yaml").read_text())
+    data["vehicle"]["hover"] = [10, 16]
+    spec = campaign_from_mapping(data, name="multicopter-hover")
+    with ProcessPoolExecutor(2) as pool:
+        s = run_campaign(spec, ["plan"], geometries=100, runs=1, seed=3, executor=pool).summary("plan")
+    print(f"hover start, seed 3: within 3 m at 20 / 30 s {s.within_at[20.0]:.0%} / {s.within_at[30.0]:.0%}, "
+          f"runs above 10 m after 30 s {s.late_runs}")
+    assert s.within_at[30.0] >= 0.88
+    assert s.late_runs is not None and s.late_runs <= 3

@@ -28,8 +28,8 @@ sum of velocity_split along t (RingBank.split_velocity; at a fresh ring):
          w_ij = w_i w_j
 
 (24 angles x 5 velocities for the default 10 m/s). A `ring_velocity_sigma` at or below
-VELOCITY_SPLIT_SIGMA is not split, and neither is a bank that ran on a hover (it is reopened
-instead, as before the split): its hypotheses are those from before the split, to the last bit.
+VELOCITY_SPLIT_SIGMA is not split, and neither is a bank that ran on a hover (a ring bank is
+started again when the hover ends, and that bank is split; a prior bank is reopened instead).
 
 The mirror ambiguity: while the observer flies a straight line, a target and its mirror image
 across that line (with mirrored velocity, still a constant-velocity target) give identical
@@ -270,6 +270,7 @@ class RingBank:
         self._spacing_sigma = init.ring_spacing_sigma
         self._velocity_sigma = sigma_v
         self._moved = False  # latched by left_hover: the observer has left where the bank started
+        self.after_hover = False  # set by the tracker on a bank it started when a hover ended
         self._prune = math.log(init.ring_prune_weight)
         self._collapse = init.ring_collapse_weight
         self.around_prior = around_prior
@@ -325,7 +326,8 @@ class RingBank:
         16 ArduPilot flights ended within 1 m, but the real PX4 slant recording (tests/
         test_replay_slant.py, 16 s hover) collapsed 25 m off with 1.9 m of sigma (16.9 m from 30 s);
         reopened as before and not split: 16 of 16 ArduPilot and 12 of 12 PX4 flights within 1 m,
-        the recordings 0.74 / 1.60 m."""
+        the recordings 0.74 / 1.60 m. A ring bank is now started again when its hover ends
+        (left_hover), and the new bank, whose observer moves, is split."""
         xs, ps, lws = [], [], []
         for i in range(len(self)):
             dn, de = self.x[i, 0] - observer[0], self.x[i, 1] - observer[1]
@@ -355,8 +357,7 @@ class RingBank:
 
     def left_hover(self, observer: Geometry) -> bool:
         """True once, on the first range from HOVER_RADIUS_M or more away from the point the bank
-        started from, if the bank has run HOVER_RESTART_S or longer before it: the tracker then
-        reopens the bank (reopen) and processes this range.
+        started from, if the bank has run HOVER_RESTART_S or longer before it.
 
         Ranges from one point constrain the range and its rate, never the bearing: every rotation
         of the target's track about the observer fits them. Each hypothesis' EKF, linearised at its
@@ -365,16 +366,25 @@ class RingBank:
         sigma of 0.7 m/s and errors of 5-10 m/s (NEES in the thousands); the bank collapsed onto
         one of them 1 s after the observer set off, and the track was lost 2 s later. A bank whose
         observer moves at once (every offline scenario: 6-20 m/s, or 8 m/s reached with a 0.4 s
-        time constant) leaves the radius well within HOVER_RESTART_S and is never reopened.
-        (Starting the bank again instead threw the hover's radial information away: the PX4
-        pymavlink flights, a 10 s hover, then failed 2 in 12 after a close pass.)"""
+        time constant) leaves the radius well within HOVER_RESTART_S.
+
+        The tracker then starts a ring bank again from this range (a prior bank is reopened,
+        reopen, because its weights carry the prior). A fresh ring has all that the hover told a
+        ring bank: the range. Measured on the multicopter campaign held still for the first
+        10-16 s (`vehicle.hover`, the PX4 wait on the ground and climb; seed 0 / 1, 400 runs each,
+        within 3 m at 30 s, runs above 10 m after 30 s): reopened 81 / 82%, 44 / 31 runs; started
+        again 94 / 91%, 4 / 6 runs; held 1.5-6 s (seed 0) 96% and 8 runs (worst at 60 s 98 m)
+        against 99% and none. (Before the clearance rule and the velocity split, starting again
+        had failed 2 in 12 PX4 pymavlink e2e flights after a close pass.) A bank the tracker
+        started when a hover ended (after_hover) is never started again for one: an observer
+        creeping at under 1 m/s would restart it every second."""
         if self._moved:
             return False
         dn, de = observer[0] - self.origin[0], observer[1] - self.origin[1]
         if dn * dn + de * de < self.HOVER_RADIUS_M**2:
             return False
         self._moved = True
-        return self.time_s - self.t0 >= self.HOVER_RESTART_S
+        return self.time_s - self.t0 >= self.HOVER_RESTART_S and not self.after_hover
 
     @property
     def weights(self) -> np.ndarray:

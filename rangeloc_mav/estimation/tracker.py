@@ -23,12 +23,14 @@ A restart uses `init.reinit_mode` (default `ring`, around the current range); `p
 configured prior. The very first start uses `init.mode`. Wherever `prior` is asked for but
 `init.position` is None, the tracker falls back to `ring`: there is nothing else to start from.
 
-A ring bank that ran for RingBank.HOVER_RESTART_S or longer on a hovering observer (within
-RingBank.HOVER_RADIUS_M of where it started) has its hypotheses' tangential and velocity
-covariance reopened on the first range after the observer leaves: ranges from one point say
-nothing about the bearing, yet the hypotheses gain spurious information from them
-(RingBank.left_hover, RingBank.reopen). Not a re-initialisation (states and weights are kept).
-A bank whose observer set off at once has its velocity prior split instead (RingBank.split_velocity).
+A bank that ran for RingBank.HOVER_RESTART_S or longer on a hovering observer (within
+RingBank.HOVER_RADIUS_M of where it started) is dealt with on the first range after the observer
+leaves (RingBank.left_hover): ranges from one point say nothing about the bearing, yet the
+hypotheses gain spurious information from them. A ring bank is started again from that range (a
+fresh ring: what the hover told it, the range, the fresh ring has too); a prior bank, whose
+weights carry the prior, has its hypotheses' tangential and velocity covariance reopened
+(RingBank.reopen). Neither is a re-initialisation. A bank whose observer set off at once has its
+velocity prior split instead (RingBank.split_velocity).
 
 Readings that are not measurements (check_range: NaN/inf time or range, range <= 0, outside
 [min_range, max_range], bad sigma; or a non-finite observer position) are rejected before any
@@ -233,9 +235,14 @@ class TargetTracker:
         if bank is not None and not bank.moved:
             if bank.left_hover(obs):
                 # the bank ran on ranges from a hovering observer, which fix the range and its rate
-                # but not the bearing, and gave its hypotheses spurious information: reopen their
-                # tangential and velocity covariance (RingBank.reopen)
-                log.debug("ring bank reopened at t=%.3f: the observer left its hover", m.time_s)
+                # but not the bearing, and gave its hypotheses spurious information (left_hover)
+                if not bank.around_prior:
+                    log.debug("ring bank started again at t=%.3f: the observer left its hover", m.time_s)
+                    up = self._start(m, obs, sigma, "ring", reinit_reason=None)
+                    assert self._bank is not None
+                    self._bank.after_hover = True  # a slow drift must not start it again and again
+                    return up
+                log.debug("prior bank reopened at t=%.3f: the observer left its hover", m.time_s)
                 bank.reopen(obs)
             elif bank.moved:  # set off at once: split the velocity prior (RingBank.split_velocity)
                 bank.split_velocity(obs)

@@ -99,12 +99,16 @@ class VehicleRanges:
     heading: AnyInterval = _ANY_ANGLE  # rad from north, the initial course
     velocity_time_constant: float = 0.0  # s, the vehicle's velocity response (0 = ideal)
     yaw_time_constant: float = 0.0  # s
+    # s the vehicle holds still at its start, ranging, before guidance flies (as the service holds
+    # while it climbs; on PX4 ranging began 12 s before take-off and the climb took 4 s more)
+    hover: AnyInterval = 0.0
 
     def __post_init__(self) -> None:
         _interval(self, "speed", 0.0, strict=True)
         _interval(self, "max_turn_rate", 0.0, strict=True)
         _interval(self, "altitude", 0.0)
         _interval(self, "heading")
+        _interval(self, "hover", 0.0)
         require(self.velocity_time_constant >= 0, "velocity_time_constant", "must be >= 0")
         require(self.yaw_time_constant >= 0, "yaw_time_constant", "must be >= 0")
 
@@ -264,6 +268,7 @@ class Geometry:
     target_speed: float
     target_heading: float
     sigma: float
+    hover: float = 0.0  # s held still at the start, before guidance flies
 
     @property
     def target_position(self) -> tuple[float, float]:
@@ -288,9 +293,11 @@ def draw_geometry(spec: CampaignSpec, seed: int, index: int) -> Geometry:
     parked = bool(rng.random() < tg.parked_probability)
     t_speed, t_heading = u(tg.speed), u(tg.heading)
     sigma = u(spec.sensor.sigma)
+    hover = u(v.hover)  # drawn last: a spec without a hover keeps every geometry it had before
     return Geometry(index=index, speed=speed, max_turn_rate=rate, altitude=alt, heading=heading,
                     target_distance=dist, target_bearing=bearing, target_parked=parked,
-                    target_speed=0.0 if parked else t_speed, target_heading=t_heading, sigma=sigma)
+                    target_speed=0.0 if parked else t_speed, target_heading=t_heading, sigma=sigma,
+                    hover=hover)
 
 
 def geometry_scenario(spec: CampaignSpec, geom: Geometry) -> Scenario:
@@ -298,7 +305,8 @@ def geometry_scenario(spec: CampaignSpec, geom: Geometry) -> Scenario:
     v, s = spec.vehicle, spec.sensor
     return Scenario(
         duration=spec.duration, dt=spec.dt,
-        observer=ObserverSpec(position=(0.0, 0.0), heading=geom.heading, speed=geom.speed,
+        observer=ObserverSpec(position=(0.0, 0.0), heading=geom.heading,
+                              speed=0.0 if geom.hover > 0 else geom.speed,
                               altitude=geom.altitude, max_speed=geom.speed, max_turn_rate=geom.max_turn_rate,
                               velocity_time_constant=v.velocity_time_constant,
                               yaw_time_constant=v.yaw_time_constant),
@@ -332,6 +340,7 @@ class RunTask:
     seed: int  # the World's
     scenario: Scenario
     time_decisions: bool  # replay the run's guidance problems through a fresh strategy, timed
+    hover_s: float = 0.0  # the geometry's hover: held still, ranging, before guidance flies
 
 
 @dataclass(frozen=True)
@@ -362,7 +371,8 @@ def run_task(task: RunTask) -> RunOutcome:
     """One closed-loop run (a module-level function, so a process pool can pickle it)."""
     try:
         t0 = time.perf_counter()
-        rec = run_closed_loop(task.scenario, task.strategy, task.seed, record_problems=task.time_decisions)
+        rec = run_closed_loop(task.scenario, task.strategy, task.seed, record_problems=task.time_decisions,
+                              hover_s=task.hover_s)
         loop_s = time.perf_counter() - t0
         decision_ns = 0
         if task.time_decisions and rec.problems:
@@ -515,7 +525,7 @@ def plan(spec: CampaignSpec, strategies: Sequence[str], geometries: int, runs: i
         for s in strategies:
             guidance_config(scn, s)
     tasks = [RunTask(strategy=s, geometry=g.index, run=r, seed=world_seed(seed, g.index, r), scenario=scn,
-                     time_decisions=(r == 0))
+                     time_decisions=(r == 0), hover_s=g.hover)
              for s in strategies for g, scn in zip(geoms, scenarios, strict=True) for r in range(runs)]
     return geoms, tasks
 

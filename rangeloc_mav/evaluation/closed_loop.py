@@ -206,6 +206,7 @@ def run_closed_loop(
     record_problems: bool = False,
     estimator: EstimatorConfig | None = None,
     min_standoff: float = SafetyConfig.min_standoff,
+    hover_s: float = 0.0,
 ) -> RunRecord:
     """One closed-loop run of `scenario` flying `strategy` (None: the scenario's `guidance.strategy`,
     else the default, as `simulate` flies it), world seeded with `seed`.
@@ -213,6 +214,9 @@ def run_closed_loop(
     `estimator` replaces the scenario's estimator section (used to try tunings); its prior, when
     `init.mode` is prior and no position is given, is drawn from the world as for the scenario.
     `min_standoff` is the clearance rule's (safety.min_standoff, guidance/clearance.py).
+    For the first `hover_s` seconds the observer is held still (commanded to zero velocity) while
+    the localiser steps on every range, as the service holds while it climbs: the estimator runs,
+    the guidance's commands are dropped.
     """
     world = World(scenario, seed=seed)
     if estimator is None:
@@ -245,7 +249,7 @@ def run_closed_loop(
     obs, tgt = world.observer, world.target
     initial_heading = obs.course
     flying = initial_heading
-    velocity = Command.from_heading(flying, gcfg.speed)
+    velocity = Command(0.0, 0.0, flying) if hover_s > 0 else Command.from_heading(flying, gcfg.speed)
     faults = [f for f in scenario.faults if f.kind in _OFFLINE_FAULTS]
     manoeuvres_done: set[int] = set()
     for k in range(n):
@@ -263,12 +267,16 @@ def run_closed_loop(
             range_m[k] = reading.range
             own = OwnState(t, (obs.north, obs.east), (obs.vn, obs.ve), obs.course, obs.down)
             res = loc.step(RangeMeasurement(t, reading.range), own)
-            loc.refresh()  # as the service does, once the command has left
+            holding = t < hover_s - 1e-9
+            if not holding:
+                loc.refresh()  # as the service does, once the command has left
             est = res.update.estimate
             if est is not None:
                 estimate[k] = (*est.position, *est.velocity)
                 covariance[k] = est.covariance
-            if res.command is not None:
+            if holding:
+                velocity = Command(0.0, 0.0, flying)
+            elif res.command is not None:
                 flying = res.command.heading
                 velocity = Command(*res.command.velocity, flying)
                 commanded[k] = True
