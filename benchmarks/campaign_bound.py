@@ -46,8 +46,8 @@ BEYOND_M = WITHIN_M / math.sqrt(math.log(20.0))  # RMSE above which P(error < 3 
 def one(task: tuple[str, str, int, int, int]) -> tuple[str, int, int, list[float], list[float], list[float]]:
     spec_path, strategy, seed, g, r = task
     spec = load_campaign_spec(Path(spec_path))
-    scenario = geometry_scenario(spec, draw_geometry(spec, seed, g))
-    rec = run_closed_loop(scenario, strategy, world_seed(seed, g, r))
+    geom = draw_geometry(spec, seed, g)
+    rec = run_closed_loop(geometry_scenario(spec, geom), strategy, world_seed(seed, g, r), hover_s=geom.hover)
     truth, nominal = pcrlb_m(rec), pcrlb_m(rec, q=float(rec.q))
     k = [int(np.searchsorted(rec.time_s, t - 1e-9)) for t in CHECKPOINTS]
     return (strategy, g, r, [float(rec.error_m[i]) for i in k], [float(truth[i]) for i in k],

@@ -63,24 +63,24 @@ class Command:
 @dataclass(frozen=True, slots=True)
 class _Flown:
     """The last step as refresh() needs it: its problem and command, the estimate's velocity (m/s),
-    the time since the step before (s), and the tracker's restart count then."""
+    the time since the step before (s), and the tracker's start count then."""
 
     problem: GuidanceProblem
     command: Command
     target_velocity: tuple[float, float]
     interval_s: float
-    restarts: int
+    starts: int
 
 
 @dataclass(frozen=True, slots=True)
 class _TurnAhead:
     """A turn rate (rad/s) chosen by refresh() for one step: the one after `after`, due one interval
-    (s) after it, on a track with `restarts` restarts."""
+    (s) after it, on the track of the tracker's `starts`-th start."""
 
     after: Command
     interval_s: float
     rate: float
-    restarts: int
+    starts: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,7 +198,7 @@ class Localiser:
             limited=clear.limited,
         )
         self.last_command = command
-        self._flown = _Flown(problem, command, est.velocity, interval, self.tracker.reinitialisations)
+        self._flown = _Flown(problem, command, est.velocity, interval, self.tracker.starts)
         return StepResult(update, command)
 
     def _is_due(self, ahead: _TurnAhead | None, last: Command | None, time_s: float) -> bool:
@@ -207,7 +207,7 @@ class Localiser:
         (no restart in between, nor on this range)?"""
         return (ahead is not None and last is ahead.after
                 and abs(time_s - ahead.after.time_s - ahead.interval_s) < 0.5 * ahead.interval_s
-                and self.tracker.reinitialisations == ahead.restarts)
+                and self.tracker.starts == ahead.starts)
 
     def refresh(self) -> None:
         """Beside the hot path, after the last step's command has left: a strategy that plans ahead
@@ -232,4 +232,4 @@ class Localiser:
             prev_heading=command.heading, dt=dt, hypotheses=hyp, planned_turn_rate=None)
         rate = self._plan_ahead(nxt)
         if rate is not None:
-            self._ahead = _TurnAhead(command, h, rate, flown.restarts)
+            self._ahead = _TurnAhead(command, h, rate, flown.starts)

@@ -144,6 +144,16 @@ def test_a_hover_is_drawn_last_and_holds_the_vehicle_still() -> None:
         a, b = draw_geometry(plain, 4, g), draw_geometry(held, 4, g)
         assert a.hover == 0.0 and 2.0 <= b.hover <= 3.0
         assert dataclasses.replace(b, hover=0.0) == a
+    # and the draws of before the key existed (7c67c7f), to the bit
+    for g, (alt, heading, dist, bearing, speed) in {
+        0: (29.524874114154084, -2.6336849359581276, 84.66202487955266, -0.7760576782802868,
+            0.5235834484320854),
+        7: (14.09862105427271, -2.5207715538256394, 30.7113419658975, 0.7527275633558492,
+            1.4385367230383863),
+    }.items():
+        b = draw_geometry(held, 4, g)
+        assert (b.altitude, b.heading, b.target_distance, b.target_bearing, b.target_speed) == (
+            alt, heading, dist, bearing, speed)
     geom = draw_geometry(held, 4, 0)
     scn = geometry_scenario(held, geom)
     assert scn.observer.speed == 0.0 and scn.observer.max_speed == 8.0

@@ -70,6 +70,22 @@ def test_ring_bank_is_started_again_when_the_observer_leaves_a_hover() -> None:
     assert np.abs(np.hypot(bank.x[:, 0] - 1.0, bank.x[:, 1]) - z).max() < 0.5
 
 
+def test_an_outlier_leaving_the_hover_starts_no_ring() -> None:
+    """The first range off the hover point 15 m long: the old bank's gate rejects it and the ring
+    is started from the next range, which it lets through."""
+    tr = TargetTracker(EstimatorConfig())
+    starts = {}
+    for k in range(33):
+        t = 0.1 * k
+        obs = (10.0 * max(t - 3.0, 0.0), 0.0)
+        z = math.hypot(40.0 - obs[0], 3.0 * t) + (15.0 if k == 31 else 0.0)
+        up = tr.process(RangeMeasurement(t, z), (*obs, 0.0))
+        assert tr.bank is not None
+        starts[k] = (tr.bank.t0, up.accepted)
+    assert starts[31] == (0.0, False)  # rejected by the hover's bank, which goes on
+    assert starts[32] == (pytest.approx(3.2), True) and tr.bank.after_hover and tr.reinitialisations == 0
+
+
 def test_a_bank_started_after_a_hover_is_not_started_again_by_a_creep() -> None:
     """0.5 m/s after the hover: 1 m from the new bank's start only 2 s later, past HOVER_RESTART_S.
     That bank is not started again (it would be every 2 s); it is split, as a moving start is."""
@@ -110,11 +126,11 @@ def test_bank_of_a_moving_observer_is_not_started_again() -> None:
 @pytest.mark.slow
 def test_hover_start_campaign_keeps_its_late_tail_small() -> None:
     """The packaged multicopter campaign held still for its first 10-16 s (`vehicle.hover`, the PX4
-    wait on the ground and climb), `plan`, 100 geometries x 1 run, seed 3 (not one of the seeds the
-    rule was measured on). Measured on seeds 0-2, 400 runs each (docs/estimator.md "Hover starts"):
-    within 3 m at 30 s 91-96% and 0-6 runs above 10 m after 30 s when the ring bank is started
-    again, 81-83% and 26-44 runs when it was reopened. Here: 43 / 95% at 20 / 30 s and no late run;
-    reopened, 26 / 83% and 12 late runs. ~15 s on 2 cores."""
+    wait on the ground and climb), `plan`, 100 geometries x 2 runs, seed 3 (not one of the seeds
+    the rule was measured on). Measured on seeds 0-2, 400 runs each (docs/estimator.md "Hover
+    starts"): within 3 m at 30 s 90-94% and 4-6 runs above 10 m after 30 s when the ring bank is
+    started again, 84-86% and 26-33 runs when it was reopened. Here: 95% and 2 runs; reopened,
+    84.5% and 11. ~30 s on 2 cores."""
     from concurrent.futures import ProcessPoolExecutor
 
     import yaml
@@ -126,8 +142,39 @@ def test_hover_start_campaign_keeps_its_late_tail_small() -> None:
     data["vehicle"]["hover"] = [10, 16]
     spec = campaign_from_mapping(data, name="multicopter-hover")
     with ProcessPoolExecutor(2) as pool:
-        s = run_campaign(spec, ["plan"], geometries=100, runs=1, seed=3, executor=pool).summary("plan")
+        s = run_campaign(spec, ["plan"], geometries=100, runs=2, seed=3, executor=pool).summary("plan")
     print(f"hover start, seed 3: within 3 m at 20 / 30 s {s.within_at[20.0]:.0%} / {s.within_at[30.0]:.0%}, "
           f"runs above 10 m after 30 s {s.late_runs}")
-    assert s.within_at[30.0] >= 0.88
-    assert s.late_runs is not None and s.late_runs <= 3
+    assert s.within_at[30.0] >= 0.89
+    assert s.late_runs is not None and s.late_runs <= 5
+
+
+def test_no_turn_planned_on_the_hover_bank_is_flown_on_the_new_ring() -> None:
+    """`plan` chooses the next step's turn beside the hot path (Localiser.refresh), on the bank of
+    the moment. The step whose range starts the ring again after the hover must not fly a turn
+    chosen on the bank it replaced (Localiser._is_due compares the tracker's `starts`)."""
+    from rangeloc_mav.evaluation.campaign import (
+        campaign_from_mapping,
+        draw_geometry,
+        geometry_scenario,
+        world_seed,
+    )
+    from rangeloc_mav.evaluation.closed_loop import estimator_config, run_closed_loop
+
+    spec = campaign_from_mapping({"vehicle": {"speed": 8, "max_turn_rate": 0.6, "hover": [2, 3]},
+                                  "duration": 8.0})
+    geom = draw_geometry(spec, 4, 0)
+    scn = geometry_scenario(spec, geom)
+    rec = run_closed_loop(scn, "plan", world_seed(4, 0, 0), record_problems=True, hover_s=geom.hover)
+    assert len(rec.problems) == len(rec.time_s) == int(rec.measured.sum())  # one decision per range
+    tr = TargetTracker(estimator_config(scn))  # the run's tracker again, on the run's ranges
+    restart = None
+    for k, t in enumerate(rec.time_s):
+        obs = (float(rec.observer[k, 0]), float(rec.observer[k, 1]), -float(rec.height_m[k]))
+        tr.process(RangeMeasurement(float(t), float(rec.range_m[k])), obs)
+        if restart is None and tr.starts == 2:
+            restart = k
+    assert restart is not None and rec.time_s[restart] >= geom.hover and tr.bank is not None
+    planned = [p.planned_turn_rate is not None for p, _ in rec.problems]
+    assert planned[restart - 1] and not planned[restart]  # planned on the old bank; not flown
+    assert any(planned[restart + 1:])  # planning goes on on the new ring

@@ -371,13 +371,15 @@ class RingBank:
         The tracker then starts a ring bank again from this range (a prior bank is reopened,
         reopen, because its weights carry the prior). A fresh ring has all that the hover told a
         ring bank: the range. Measured on the multicopter campaign held still for the first
-        10-16 s (`vehicle.hover`, the PX4 wait on the ground and climb; seed 0 / 1, 400 runs each,
-        within 3 m at 30 s, runs above 10 m after 30 s): reopened 81 / 82%, 44 / 31 runs; started
-        again 94 / 91%, 4 / 6 runs; held 1.5-6 s (seed 0) 96% and 8 runs (worst at 60 s 98 m)
-        against 99% and none. (Before the clearance rule and the velocity split, starting again
-        had failed 2 in 12 PX4 pymavlink e2e flights after a close pass.) A bank the tracker
-        started when a hover ended (after_hover) is never started again for one: an observer
-        creeping at under 1 m/s would restart it every second."""
+        10-16 s (`vehicle.hover`, the PX4 wait on the ground and climb; seeds 0 / 1 / 2, 400 runs
+        each, within 3 m at 30 s, runs above 10 m after 30 s): reopened 84 / 85 / 86%, 33 / 30 / 26
+        runs; started again 94 / 90 / 93%, 4 / 6 / 4 runs; held 1.5-6 s (seed 0) 95% and 8 runs
+        against 100% and none. The range that ends the hover must pass the old bank's gate first
+        (defer_hover_exit): a fresh ring on an outlier would put every hypothesis off the target.
+        (Before the clearance rule and the velocity split, starting again had failed 2 in 12 PX4
+        pymavlink e2e flights after a close pass.) A bank the tracker started when a hover ended
+        (after_hover) is never started again for one: an observer creeping at under 1 m/s would
+        restart it every second."""
         if self._moved:
             return False
         dn, de = observer[0] - self.origin[0], observer[1] - self.origin[1]
@@ -385,6 +387,10 @@ class RingBank:
             return False
         self._moved = True
         return self.time_s - self.t0 >= self.HOVER_RESTART_S and not self.after_hover
+
+    def defer_hover_exit(self) -> None:
+        """The range that left the hover was gated out: left_hover asks again on the next one."""
+        self._moved = False
 
     @property
     def weights(self) -> np.ndarray:

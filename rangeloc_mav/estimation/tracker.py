@@ -108,6 +108,7 @@ class TargetTracker:
         self.rejected = 0
         self.rejections_by_reason: dict[str, int] = {}
         self.reinitialisations = 0
+        self.starts = 0  # every (re)start of a filter or bank, the hover's included: a new track
         self.last_reinit_reason: str | None = None
 
     # --- state --------------------------------------------------------------------------------
@@ -232,18 +233,17 @@ class TargetTracker:
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "gap longer than max_predict_gap")
 
         bank = self._bank
+        hover_exit = False  # a ring bank that ran on a hover: start it again from this range
         if bank is not None and not bank.moved:
             if bank.left_hover(obs):
                 # the bank ran on ranges from a hovering observer, which fix the range and its rate
-                # but not the bearing, and gave its hypotheses spurious information (left_hover)
-                if not bank.around_prior:
-                    log.debug("ring bank started again at t=%.3f: the observer left its hover", m.time_s)
-                    up = self._start(m, obs, sigma, "ring", reinit_reason=None)
-                    assert self._bank is not None
-                    self._bank.after_hover = True  # a slow drift must not start it again and again
-                    return up
-                log.debug("prior bank reopened at t=%.3f: the observer left its hover", m.time_s)
-                bank.reopen(obs)
+                # but not the bearing, and gave its hypotheses spurious information (left_hover).
+                # A ring bank is started again from this range once the old bank's gate has let it
+                # through (a fresh ring on an outlier would put every hypothesis off the target)
+                hover_exit = not bank.around_prior
+                if bank.around_prior:
+                    log.debug("prior bank reopened at t=%.3f: the observer left its hover", m.time_s)
+                    bank.reopen(obs)
             elif bank.moved:  # set off at once: split the velocity prior (RingBank.split_velocity)
                 bank.split_velocity(obs)
         if self._bank is not None:
@@ -261,6 +261,8 @@ class TargetTracker:
         if not ok and math.isnan(nis):  # NaN in the filter, not an outlier
             return self._start(m, obs, sigma, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
         if not ok:
+            if hover_exit and self._bank is not None:
+                self._bank.defer_hover_exit()  # the next range asks again
             if self._consecutive_rejections == 0:
                 self._run_started = m.time_s
             if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
@@ -271,6 +273,12 @@ class TargetTracker:
         if health is not None:
             return self._start(m, obs, sigma, cfg.init.reinit_mode, f"unhealthy: {health}")
         self._consecutive_rejections = 0
+        if hover_exit:
+            log.debug("ring bank started again at t=%.3f: the observer left its hover", m.time_s)
+            up = self._start(m, obs, sigma, "ring", reinit_reason=None)
+            assert self._bank is not None
+            self._bank.after_hover = True  # a slow drift must not start it again and again
+            return up
         if self._bank is not None:
             self._keep_ring_range(m.time_s, m.range_m, sigma, obs)
             single = self._bank.collapsed()
@@ -498,6 +506,7 @@ class TargetTracker:
     ) -> TrackerUpdate:
         """(Re)start from measurement m: a ring bank around it, or the prior updated with it."""
         cfg = self.config
+        self.starts += 1
         reinit = reinit_reason is not None
         if reinit:
             self.reinitialisations += 1

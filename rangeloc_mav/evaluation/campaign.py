@@ -301,7 +301,8 @@ def draw_geometry(spec: CampaignSpec, seed: int, index: int) -> Geometry:
 
 
 def geometry_scenario(spec: CampaignSpec, geom: Geometry) -> Scenario:
-    """The sim Scenario of one geometry (observer at the origin, target by distance and bearing)."""
+    """The sim Scenario of one geometry (observer at the origin, target by distance and bearing).
+    A geometry with a hover starts at rest: fly it with run_closed_loop(..., hover_s=geom.hover)."""
     v, s = spec.vehicle, spec.sensor
     return Scenario(
         duration=spec.duration, dt=spec.dt,

@@ -266,8 +266,10 @@ def run_closed_loop(
         if reading is not None:
             range_m[k] = reading.range
             own = OwnState(t, (obs.north, obs.east), (obs.vn, obs.ve), obs.course, obs.down)
-            res = loc.step(RangeMeasurement(t, reading.range), own)
             holding = t < hover_s - 1e-9
+            if holding:  # as the service does while it does not stream guidance: the first flown
+                loc.last_command = None  # heading turns from the vehicle's, not from dropped ones
+            res = loc.step(RangeMeasurement(t, reading.range), own)
             if not holding:
                 loc.refresh()  # as the service does, once the command has left
             est = res.update.estimate
