@@ -108,6 +108,29 @@ def test_matches_filterpy_generic_predict_update() -> None:
         np.testing.assert_allclose(ours.P, ref.P, rtol=1e-9, atol=1e-9)
 
 
+def test_window_mean_follows_every_new_range_and_the_learned_noise() -> None:
+    """The monitor's mean NIS is computed once per range and reused by the estimate; the reuse must
+    never outlive a new entry in the window (the deque at its maxlen keeps its length) or a new
+    learned noise bound."""
+    tr = TargetTracker(EstimatorConfig(consistency_window=3))
+    tr._bank, tr._ekf = None, RangeEKF(np.zeros(4), np.eye(4), 0.0, q=0.1)
+
+    def expected() -> float:
+        now = tr.noise.upper_scale_sq
+        return sum(n * min(1.0, s2 / now) for n, s2 in tr._nis) / len(tr._nis)
+
+    for nis in (1.0, 2.0, 3.0, 9.0, 0.5):  # the last two push out the oldest: the length stays 3
+        tr._nis.append((nis, 1.0))
+        assert tr.mean_nis() == pytest.approx(expected(), rel=1e-12)
+        assert tr.mean_nis() == pytest.approx(expected(), rel=1e-12)  # the cached value
+    before = tr.mean_nis()
+    for k in range(12):  # noisy ranges: the learned scale, and its bound, go up
+        tr.noise.add(0.1 * k, 50.0 + (4.0 if k % 2 else -4.0), 1.0)
+    assert tr.noise.upper_scale_sq > 1.0
+    assert tr.mean_nis() == pytest.approx(expected(), rel=1e-12)
+    assert tr.mean_nis() < before
+
+
 def test_gated_update_leaves_state_and_health_detects_problems() -> None:
     f = RangeEKF(np.array([0.0, 0.0, 0.0, 0.0]), np.eye(4), 0.0, q=0.1)
     x, p = f.x.copy(), f.P.copy()

@@ -49,6 +49,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from rangeloc_mav.estimation.range_model import Geometry, second_order_terms, slant_range
 
 _LN_2PI = math.log(2.0 * math.pi)
+_EYE4 = np.eye(4)
 # Position variance below this (m^2) means the covariance collapsed: the filter would
 # ignore every future range. 1e-8 m^2 is (0.1 mm)^2, far below any real range sensor.
 _MIN_POSITION_VARIANCE = 1e-8
@@ -160,20 +161,22 @@ class RangeEKF:
         if hr < 1e-9:
             return False, math.inf, -math.inf
         r = sigma * sigma
-        y, s, _, _ = self._linearised(z, r, dn, de, height, hr, p)  # (6)-(7) or (6')-(7') at x-
+        y, s, hrow, ri0 = self._linearised(z, r, dn, de, height, hr, p)  # (6)-(7) or (6')-(7') at x-
         nis = y * y / s  # (8)
         loglik = -0.5 * (nis + _LN_2PI + math.log(s))  # (12)
         if not nis <= gate:  # also catches NaN
             return False, nis, loglik
-        # Gauss-Newton on the range (13)-(15); one pass is the EKF's (9)-(10)
-        xi = x
-        for _ in range(self.iterations):
-            dn, de = xi[0] - on, xi[1] - oe
-            hi = slant_range(dn, de, height)  # (13) h(x_i)
-            if hi < 1e-9:  # the iterate reached the observer: keep the last step
-                break
-            yi, si, hrow, ri = self._linearised(z, r, dn, de, height, hi, p)  # at x_i, with P-
-            yi -= float(hrow @ (x - xi))  # (14) y_i = z - h(x_i) - H_i (x- - x_i)
+        # Gauss-Newton on the range (13)-(15); one pass is the EKF's (9)-(10). The first pass is
+        # linearised at x_0 = x-, as the gate was: (13)-(14) give the gate's y and S again.
+        xi, yi, si, ri = x, y, s, ri0
+        for i in range(self.iterations):
+            if i:
+                dn, de = xi[0] - on, xi[1] - oe
+                hi = slant_range(dn, de, height)  # (13) h(x_i)
+                if hi < 1e-9:  # the iterate reached the observer: keep the last step
+                    break
+                yi, si, hrow, ri = self._linearised(z, r, dn, de, height, hi, p)  # at x_i, with P-
+                yi -= float(hrow @ (x - xi))  # (14) y_i = z - h(x_i) - H_i (x- - x_i)
             pht = p @ hrow
             k = pht / si  # (9) K_i = P- H_i^T / S_i
             xn = x + k * yi  # (15) x_{i+1} = x- + K_i y_i
@@ -182,9 +185,9 @@ class RangeEKF:
             if step < 1e-4 * (1.0 + sigma):  # converged (well below the range noise)
                 break
         kf.x = xi  # (10)
-        ikh = np.eye(4) - np.outer(k, hrow)
+        ikh = _EYE4 - k[:, None] * hrow  # I - K H (np.outer's own product, without its call)
         # (11)/(16) Joseph form with the last K_i, H_i; with (7') its "R" is S_i - H_i P- H_i^T
-        kf.P = ikh @ p @ ikh.T + ri * np.outer(k, k)
+        kf.P = ikh @ p @ ikh.T + ri * (k[:, None] * k)
         kf.y = y
         kf.S = s
         kf.SI = 1.0 / s

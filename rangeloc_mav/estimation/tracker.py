@@ -104,6 +104,7 @@ class TargetTracker:
         self._consecutive_rejections = 0
         self._nis: deque[tuple[float, float]] = deque(maxlen=max(1, self.config.consistency_window))
         self._nis_t: deque[float] = deque(maxlen=max(1, self.config.consistency_window))
+        self._window_cache: tuple[float, int, tuple[float, float], float] | None = None
         self.accepted = 0
         self.rejected = 0
         self.rejections_by_reason: dict[str, int] = {}
@@ -193,8 +194,14 @@ class TargetTracker:
         the noise is being learned, a NIS against too small a noise says "more noise than I was
         told", not "wrong filter". Never scaled up: an early noise estimate that an outlier
         inflated must not turn old ranges into evidence against the filter."""
-        now = self.noise.upper_scale_sq
-        return sum(nis * min(1.0, s2 / now) for nis, s2 in self._nis) / len(self._nis)
+        now, window = self.noise.upper_scale_sq, self._nis
+        c = self._window_cache  # asked twice per range (the monitor, then the estimate): once is enough
+        if c is not None and c[0] == now and c[1] == len(window) and c[2] is window[-1]:
+            return c[3]
+        mean = sum(nis * min(1.0, s2 / now) for nis, s2 in window) / len(window)
+        # holding the last entry keeps its identity unique: any append gives a new last object
+        self._window_cache = (now, len(window), window[-1], mean)
+        return mean
 
     def _consistent(self) -> bool:
         """False while the NIS window (at least half full) says the filter does not fit its ranges."""
