@@ -159,6 +159,24 @@ def test_heartbeats_that_are_not_the_vehicle() -> None:
     assert m.heartbeat_reject_reason(fake_comp1, 1) == "heartbeat not from an autopilot"
 
 
+@pytest.mark.parametrize("vehicle_type", [mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_TYPE_GROUND_ROVER,
+                                          mavlink2.MAV_TYPE_VTOL_TILTROTOR, mavlink2.MAV_TYPE_SUBMARINE])
+def test_an_ardupilot_vehicle_that_is_not_a_copter_is_not_ours_to_fly(vehicle_type: int) -> None:
+    """Its custom_mode 4 is not GUIDED (Plane: ACRO, Rover: HOLD) and our GUIDED request would set
+    that mode: its heartbeats are rejected, by reason. PX4's modes do not depend on the vehicle."""
+    msg = from_wire(mavlink2.MAVLink_heartbeat_message(vehicle_type, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                       128, 4, 4, 3), 1, 1)
+    assert m.vehicle_status_from_heartbeat(msg, 1) is None
+    assert m.heartbeat_reject_reason(msg, 1) == "ArduPilot vehicle that is not a copter"
+    px4 = from_wire(mavlink2.MAVLink_heartbeat_message(vehicle_type, mavlink2.MAV_AUTOPILOT_PX4,
+                                                       128, 6 << 16, 4, 3), 1, 1)
+    assert m.vehicle_status_from_heartbeat(px4, 1) is not None
+    for copter in sorted(m.ARDUCOPTER_TYPES):
+        ok = from_wire(mavlink2.MAVLink_heartbeat_message(copter, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                          128, 4, 4, 3), 1, 1)
+        assert m.is_offboard_mode(m.vehicle_status_from_heartbeat(ok, 1))
+
+
 def test_offboard_and_hold_commands() -> None:
     assert m.offboard_mode_command("px4", 1).param2 == 6
     assert m.offboard_mode_command("ardupilot", 1).param2 == 4

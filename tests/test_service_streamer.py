@@ -304,3 +304,64 @@ def test_the_service_gates_its_streamer_on_its_supervisor_in_the_service_clock()
     texts = [m.text for m in out if m.get_type() == "STATUSTEXT"]
     assert texts[-1].startswith("rangeloc: failsafe"), texts  # recorded after the outer change
     assert svc.summary()["setpoints_refused"] == 1
+
+
+def test_ranges_that_cannot_be_placed_go_stale_and_stop_the_last_command() -> None:
+    """The service's handler, fed real pymavlink frames on a service clock it does not own: a PX4
+    in OFFBOARD flies the law; then its LOCAL_POSITION_NED falls 0.4 s behind the radio (congested
+    telemetry, or the radio's clock off the autopilot's). No range can be paired with a position
+    ("no position at range time"), so none reaches the estimator; they must count as stale data and
+    stop commanding within max_data_age, not leave the last velocity flowing (it did, for 50 s and
+    300 m, until the geofence)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from rangeloc_mav.mavlink.codec import MavCodec
+
+    cfg = from_mapping(AppConfig, {"logging": {"tlog_dir": None}, "link": {"url": "udpin:127.0.0.1:9"}})
+    ap, radio, dec = mavlink2.MAVLink(None, 1, 1), mavlink2.MAVLink(None, 1, 158), MavCodec(1, 191)
+    target = (60.0, 40.0)
+
+    def frame(sender: Any, msg: Any) -> Any:
+        return dec.decode(bytes(msg.pack(sender)))[0]
+
+    async def main() -> tuple[float, list[tuple[float, Any]], Service]:
+        svc = Service(cfg, install_signals=False)
+        clock = [0.0]
+        svc.now = lambda: clock[0]  # type: ignore[method-assign]
+        svc.streamer._gate = (svc.now, svc.supervisor.may_stream)
+        sent: list[tuple[float, Any]] = []
+        svc.streamer._send = lambda sp: sent.append((clock[0], sp)) or True  # type: ignore[method-assign]
+        pos, lag_ms, lag_from = [0.0, 0.0], 0, -1.0
+        past: dict[int, tuple[float, float]] = {}
+        dt = 0.05
+        for k in range(1, int(40.0 / dt)):
+            t = k * dt
+            clock[0] = t
+            if sent and svc.supervisor.stream != Stream.NONE:  # the vehicle flies the last setpoint
+                pos[0] += sent[-1][1].vn * dt
+                pos[1] += sent[-1][1].ve * dt
+            past[round(t * 1000)] = (pos[0], pos[1])
+            if k % 5 == 0:
+                hb = mavlink2.MAVLink_heartbeat_message(2, 12, 129, 6 << 16, 4, 3)  # PX4, OFFBOARD, armed
+                svc._on_message(frame(ap, hb), None)
+            ms = round(t * 1000) - lag_ms
+            n, e = past.get(ms, pos)
+            lpn = mavlink2.MAVLink_local_position_ned_message(ms, n, e, -15.0, 0, 0, 0)
+            svc._on_message(frame(ap, lpn), None)
+            if k % 2 == 0:
+                if lag_from < 0 and t > 15.0 and svc.supervisor.stream == Stream.GUIDANCE:
+                    lag_from, lag_ms = t, 400
+                r = math.sqrt((pos[0] - target[0]) ** 2 + (pos[1] - target[1]) ** 2 + 15.0**2)
+                svc._on_message(frame(radio, mavlink2.MAVLink_distance_sensor_message(
+                    round(t * 1000), 50, 60000, round(r * 100), 3, 7, 0, 255)), None)
+                if svc.supervisor.stream != Stream.NONE:
+                    svc.streamer._emit()  # the streamer's periodic re-send, on this clock
+        svc.streamer.stop()
+        return lag_from, sent, svc
+
+    lag_from, sent, svc = asyncio.run(main())
+    assert lag_from > 0, "never flew guidance before the lag"
+    late = [t for t, sp in sent if t > lag_from + cfg.safety.max_data_age + 0.1]
+    assert not late, f"{len(late)} setpoints after the ranges went unusable at {lag_from:.2f} s"
+    assert svc.supervisor.state == State.FAILSAFE and "range data stale" in svc.supervisor.reason
+    assert svc.ranges_rejected["no position at range time"] > 100

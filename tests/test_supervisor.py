@@ -215,8 +215,8 @@ def test_may_stream_is_the_data_age_rule_and_a_refused_send_stops_at_once(stale:
 def test_may_stream_says_no_once_the_link_is_lost() -> None:
     s = make()
     feed(s, 0.0, mode_ours=True, converged=True)
-    s.position(3.1, 0.0, 0.0, ALT)
-    s.range_received(3.1)  # data flowing, heartbeats gone for link_timeout
+    for k in range(1, 30):  # data flowing, heartbeats gone for link_timeout
+        feed(s, 0.1 * k, mode_ours=True, converged=True, heartbeat=False)
     assert s.may_stream(3.0) and not s.may_stream(3.05)
     s.send_refused(3.05)
     assert (s.state, s.stream, s.reason) == (State.FAILSAFE, Stream.NONE, "link lost")
@@ -346,3 +346,34 @@ def test_every_change_is_recorded() -> None:
     s.tick(1.0)
     # the heartbeat comes before the estimate in this feed: initialising, then tracking
     assert [c.new for c in s.changes] == [State.STANDBY, State.INITIALISING, State.TRACKING, State.FAILSAFE]
+
+
+def test_an_estimate_older_than_max_data_age_stops_commanding() -> None:
+    """Ranges and positions keep coming but no localiser step has run on them (a handler that
+    failed): the command being flown is as old as its estimate, so commanding stops."""
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    for t in (0.2, 0.4):
+        s.heartbeat(t, flavour="px4", mode_ours=True, armed=True)
+        s.position(t, 0.0, 0.0, ALT)
+        s.range_received(t)
+    assert (s.state, s.stream) == (State.TRACKING, Stream.GUIDANCE) and s.may_stream(0.5)
+    assert not s.may_stream(0.51)
+    s.send_refused(0.51)
+    assert (s.state, s.stream, s.reason) == (State.FAILSAFE, Stream.NONE, "estimate stale")
+    assert s.latched == "failsafe"
+
+
+def test_a_pilot_heartbeat_just_past_link_timeout_still_latches() -> None:
+    """The first event after a gap past link_timeout is the heartbeat that shows the pilot's mode:
+    no tick has noticed the gap, and it must latch as a takeover, never leave PX4 a hold offer."""
+    s = make()
+    feed(s, 0.0, mode_ours=True, converged=True)
+    for k in range(1, 31):  # 3 s of data, the heartbeats lost
+        feed(s, 0.1 * k, mode_ours=True, converged=True, heartbeat=False)
+    assert s.state == State.TRACKING  # no tick has run since the link timed out
+    s.heartbeat(3.02, flavour="px4", mode_ours=False, armed=True, mode_name="POSCTL")
+    assert (s.stream, s.latched) == (Stream.NONE, "pilot")
+    for k in range(1, 11):  # the pilot flies on, everything fresh: no hold stream to engage into
+        feed(s, 3.02 + 0.1 * k, mode_ours=False)
+        assert s.stream == Stream.NONE

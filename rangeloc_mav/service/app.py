@@ -442,11 +442,14 @@ class Service:
                  ", ".join(f"{mavlink2.mavlink_map[m].msgname} {hz:g} Hz" for m, hz in MESSAGE_RATES.items()))
 
     def _on_range(self, m: Any, now: float) -> None:
-        self._apply(self.supervisor.range_received(now))
         pose = self.poses.at(m.time_s)
         if pose is None:
+            # Not fresh data: a range that cannot be placed never reaches the estimator, and while
+            # they are all like this (positions late, or the radio's clock off the autopilot's) the
+            # range data goes stale and commanding stops, rather than the last command flowing on.
             self.ranges_rejected["no position at range time"] += 1
             return
+        self._apply(self.supervisor.range_received(now))
         heading = self.yaw if self.yaw is not None else (
             math.atan2(pose.ve, pose.vn) if math.hypot(pose.vn, pose.ve) > 0.5 else 0.0)
         own = OwnState(m.time_s, (pose.north, pose.east), (pose.vn, pose.ve), heading, pose.down)

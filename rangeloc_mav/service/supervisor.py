@@ -160,6 +160,7 @@ class Supervisor:
         self._pos: tuple[float, float] | None = None
         self._alt: float | None = None
         self._range_time: float | None = None
+        self._est_time: float | None = None  # the last localiser step's
         self._est_valid = False
         self._est_converged = False
         self._est_settled = False  # within TRACKING_EXIT_FACTOR of converged: tracking may stay
@@ -182,7 +183,11 @@ class Supervisor:
         self, now: float, *, flavour: str, mode_ours: bool, armed: bool, mode_name: str = ""
     ) -> list[Action]:
         """The autopilot's HEARTBEAT (only the configured autopilot's: a GCS heartbeat is not it)."""
-        was_ours, was_armed = self._mode_ours and self._link_up(now), self._armed
+        # Ours before: the last heartbeat said so and the link was up, or we are still commanding
+        # on it (a heartbeat just past link_timeout, before any tick noticed the gap, that shows
+        # the pilot's mode must still latch, not read as "it was not ours").
+        was_ours = self._mode_ours and (self._link_up(now) or self.state in ENGAGED_STATES)
+        was_armed = self._armed
         self._hb_time, self._flavour = now, flavour
         self._mode_ours, self._mode_name, self._armed = mode_ours, mode_name, armed
         actions: list[Action] = []
@@ -212,7 +217,8 @@ class Supervisor:
         return self._update(now)
 
     def range_received(self, now: float) -> list[Action]:
-        """A range from the configured source arrived (accepted or gated: data is flowing)."""
+        """A range from the configured source that the localiser can use arrived (accepted or gated:
+        data is flowing). One that cannot be paired with a position is not: it says nothing new."""
         self._range_time = now
         return self._update(now)
 
@@ -221,6 +227,7 @@ class Supervisor:
         """After each localiser step: is there an estimate to fly on, has it converged, was the
         filter restarted (or widened) on this step; `settled`: its position 1-sigma is within
         TRACKING_EXIT_FACTOR x converged_radius (None: the same as `converged`)."""
+        self._est_time = now
         self._est_valid, self._est_converged = valid, valid and converged
         self._est_settled = valid and not restarted and (converged if settled is None else settled)
         if self._est_converged:
@@ -271,6 +278,10 @@ class Supervisor:
             return "position data stale"
         if not self._fresh(self._range_time, now):
             return "range data stale"
+        if self._est_valid and not self._fresh(self._est_time, now):
+            # ranges arrive but no step has run on them (a handler failure): the command flown
+            # is as old as the estimate it came from
+            return "estimate stale"
         return None
 
     def _set_latch(self, kind: str, reason: str) -> None:
