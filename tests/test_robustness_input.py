@@ -556,24 +556,36 @@ def run_fuzz(examples: int, shrink: bool = True) -> list[dict[str, int]]:
     return stats
 
 
+# Hypothesis's examples, derandomized, still depend on what it ran before in the same process (the
+# same property run earlier, as the mutant checks do): with 50 examples the raising pose history was
+# caught in the full suite but not when this file ran alone. 150 catch both mutants either way.
+MUTANT_EXAMPLES = 150
+# The shares of examples whose mutations reach the localiser and the streamer move with that too:
+# 0.32-0.36 and 0.48-0.51 measured (2026-12-22). A fuzz that only exercised the framing and the
+# filter would reach neither; the bounds keep a margin below what was measured.
+REACH_LOCALISER, REACH_STREAMER = 0.25, 0.40
+
+
 def test_fuzz_codec_filter_and_service_handler() -> None:
     """Mutated frames through the codec and the service's own handler (filter, pose history,
     supervisor, localiser, streamer): nothing raises inside, nothing non-finite is streamed; and the
-    mutations do reach the far end: in most examples a mutated range gets to the localiser and a
-    setpoint leaves the streamer (else the fuzz would only exercise the framing and the filter)."""
+    mutations do reach the far end: in a third of the examples a mutated range gets to the localiser,
+    and in half a setpoint leaves the streamer (else the fuzz would only exercise the framing and the
+    filter; REACH_LOCALISER, REACH_STREAMER)."""
     stats = run_fuzz(300)
     reach_localiser = sum(s["localiser"] > 0 for s in stats) / len(stats)
     reach_streamer = sum(s["setpoints"] > 0 for s in stats) / len(stats)
     steps, setpoints = sum(s["localiser"] for s in stats), sum(s["setpoints"] for s in stats)
     print(f"{len(stats)} examples: localiser reached in {reach_localiser:.0%} ({steps} steps), "
           f"streamer in {reach_streamer:.0%} ({setpoints} setpoints)")
-    assert reach_localiser >= 0.3 and reach_streamer >= 0.5, (reach_localiser, reach_streamer)
+    reach = (reach_localiser, reach_streamer)
+    assert reach_localiser >= REACH_LOCALISER and reach_streamer >= REACH_STREAMER, reach
 
 
 def test_fuzz_rejects_a_handler_that_raises_or_streams_nan(monkeypatch: pytest.MonkeyPatch) -> None:
     """The fuzz can fail, at both far ends: a pose history that raises on a time it holds no pose for,
     and a standoff limit that returns NaN (the streamer then has to replace the command by a hold,
-    and the codec refuses to encode it), are both caught within 50 examples."""
+    and the codec refuses to encode it), are both caught within MUTANT_EXAMPLES examples."""
     from hypothesis.errors import HypothesisException
 
     from rangeloc_mav.pose_history import PoseHistory
@@ -588,7 +600,7 @@ def test_fuzz_rejects_a_handler_that_raises_or_streams_nan(monkeypatch: pytest.M
     with monkeypatch.context() as m:
         m.setattr(PoseHistory, "at", raising_at)
         with pytest.raises((AssertionError, HypothesisException)):
-            run_fuzz(50, shrink=False)
+            run_fuzz(MUTANT_EXAMPLES, shrink=False)
     from rangeloc_mav.guidance import clearance
 
     def nan_standoff(*a: Any, **k: Any) -> Any:
@@ -597,7 +609,7 @@ def test_fuzz_rejects_a_handler_that_raises_or_streams_nan(monkeypatch: pytest.M
     with monkeypatch.context() as m:
         m.setattr(clearance.RangeClearance, "apply", nan_standoff)
         with pytest.raises((AssertionError, HypothesisException)):
-            run_fuzz(50, shrink=False)
+            run_fuzz(MUTANT_EXAMPLES, shrink=False)
 
 
 def test_fuzz_reaches_the_handler() -> None:
