@@ -122,13 +122,13 @@ PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "R
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO = 4
 PX4_SUB_LOITER = 3
-# Copter numbering; other ArduPilot vehicle types number their modes differently.
 # HEARTBEAT.type of the ArduCopter firmware's frames (multirotors, helicopters, coaxial/single)
 ARDUCOPTER_TYPES = frozenset({
     mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_TYPE_COAXIAL, mavlink2.MAV_TYPE_HELICOPTER,
     mavlink2.MAV_TYPE_HEXAROTOR, mavlink2.MAV_TYPE_OCTOROTOR, mavlink2.MAV_TYPE_TRICOPTER,
     mavlink2.MAV_TYPE_DODECAROTOR, mavlink2.MAV_TYPE_DECAROTOR,
 })
+# Copter numbering; other ArduPilot vehicle types number their modes differently.
 ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
                     7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 15: "AUTOTUNE", 16: "POSHOLD",
                     17: "BRAKE", 18: "THROW", 21: "SMART_RTL", 27: "AUTO_RTL"}

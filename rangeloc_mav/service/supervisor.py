@@ -261,10 +261,11 @@ class Supervisor:
         return self._latch
 
     def may_stream(self, now: float) -> bool:
-        """May a setpoint leave at `now`? The link is up and position and range data are no older
-        than safety.max_data_age. Pure and cheap: the streamer asks it right before every send.
-        It is the timing part of `_decide` (the same `_link_up` and `_stale_reason`), so a no
-        here means `_decide(now)` streams nothing; `send_refused(now)` applies it."""
+        """May a setpoint leave at `now`? The link is up and position, range and (once valid)
+        estimate are no older than safety.max_data_age. Pure and cheap: the streamer asks it right
+        before every send. It is the timing part of `_decide` (the same `_link_up` and
+        `_stale_reason`), so a no here means `_decide(now)` streams nothing; `send_refused(now)`
+        applies it."""
         return self._link_up(now) and self._stale_reason(now) is None
 
     def _link_up(self, now: float) -> bool:
