@@ -1,6 +1,6 @@
 """The one localisation step that the offline simulator and the live service both run.
 
-Per accepted range: estimator predict/update (TargetTracker), then the heading strategy on the
+Per accepted range: estimator predict/update (TargetModelSet), then the heading strategy on the
 updated estimate, then a velocity + yaw command with the clearance rule applied (every strategy's:
 guidance/clearance.py). Pure and synchronous: time comes in with the
 data (the sender's clock), the caller supplies the observer state at the measurement's time.
@@ -17,7 +17,8 @@ import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig, GuidanceConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
-from rangeloc_mav.estimation.tracker import TargetTracker, TrackerUpdate
+from rangeloc_mav.estimation.model_set import TargetModelSet
+from rangeloc_mav.estimation.tracker import TrackerUpdate
 from rangeloc_mav.guidance.clearance import RangeClearance
 from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
 from rangeloc_mav.guidance.strategies import GuidanceProblem, HeadingStrategy, Hypotheses, make_strategy
@@ -102,7 +103,7 @@ class Localiser:
     ) -> None:
         """`min_standoff`: safety.min_standoff, m, the clearance rule's 3-D distance."""
         self.guidance = guidance
-        self.tracker = TargetTracker(estimator)
+        self.tracker = TargetModelSet(estimator)
         self.clearance = RangeClearance(min_standoff)
         self.strategy = strategy if strategy is not None else make_strategy(guidance, rng)
         self.last_command: Command | None = None
@@ -209,14 +210,16 @@ class Localiser:
                 and abs(time_s - ahead.after.time_s - ahead.interval_s) < 0.5 * ahead.interval_s
                 and self.tracker.starts == ahead.starts)
 
-    def refresh(self) -> None:
-        """Beside the hot path, after the last step's command has left: a strategy that plans ahead
-        chooses the next step's turn rate now, on the problem predicted one interval on (the
+    def refresh(self, plan_ahead: bool = True) -> None:
+        """Beside the hot path, after the last step's command has left: the estimator's other target
+        model takes the range (TargetModelSet.catch_up), and with `plan_ahead` a strategy that plans
+        ahead chooses the next step's turn rate now, on the problem predicted one interval on (the
         observer along the command, each hypothesis and the estimate along their own velocities;
-        the interval is the last one between ranges). Optional: without it, the strategy chooses
-        within the next step()."""
+        the interval is the last one between ranges). Optional: without it, the next step() does
+        both (the results are the same)."""
+        self.tracker.catch_up()
         flown, self._flown = self._flown, None
-        if self._plan_ahead is None or flown is None or flown.problem.hypotheses is None:
+        if not plan_ahead or self._plan_ahead is None or flown is None or flown.problem.hypotheses is None:
             return  # nothing to plan over (no ring bank): the next step is band's, and cheap
         p, command, h = flown.problem, flown.command, flown.interval_s
         v_obs = np.array(command.velocity)

@@ -234,13 +234,15 @@ def test_statustext_cut_to_50() -> None:
 
 def test_estimate_record_round_trip() -> None:
     cov = np.array([[4.0, 0.5, 0.1, 0.2], [0.5, 9.0, 0.3, 0.4], [0.1, 0.3, 1.0, 0.05], [0.2, 0.4, 0.05, 2.0]])
-    est = Estimate(123.456789, (40.5, -30.25), (1.5, -0.5), cov, healthy=True, converged=False)
+    est = Estimate(123.456789, (40.5, -30.25), (1.5, -0.5), cov, healthy=True, converged=False,
+                   range_sigma_m=1.25, target_q=0.005)
     back = m.decode_estimate_record(from_wire(m.estimate_record(est), 1, 191))
     assert back is not None
     assert back.time_s == pytest.approx(123.456789, abs=1e-6)
     assert back.position == pytest.approx((40.5, -30.25)) and back.velocity == pytest.approx((1.5, -0.5))
     np.testing.assert_allclose(back.covariance, cov, rtol=1e-6)
     assert back.healthy and not back.converged
+    assert back.range_sigma_m == pytest.approx(1.25) and back.target_q == pytest.approx(0.005)
 
 
 def test_decision_and_state_records() -> None:

@@ -103,10 +103,10 @@ def test_primitives_are_scored_beside_the_hot_path(monkeypatch: pytest.MonkeyPat
         scored[phase[0]] += 1
         return best(self, p)
 
-    def refreshing(self: Localiser) -> None:
+    def refreshing(self: Localiser, plan_ahead: bool = True) -> None:
         phase[0] = "refresh"
         try:
-            refresh(self)
+            refresh(self, plan_ahead)
         finally:
             phase[0] = "step"
 

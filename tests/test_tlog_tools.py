@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav import cli
 from rangeloc_mav.config import AppConfig, EstimatorConfig, from_mapping
-from rangeloc_mav.estimation.tracker import TargetTracker
+from rangeloc_mav.estimation.model_set import TargetModelSet
 from rangeloc_mav.evaluation.replay import ReplayReport, replay_tlog
 from rangeloc_mav.evaluation.tlog_plot import plot_tlog, turn_rates
 from rangeloc_mav.mavlink import messages as mm
@@ -131,9 +131,10 @@ def test_replay_without_logged_estimates_says_so(reports: dict[str, ReplayReport
 
 def _service_style_tlog(directory: Path, shift_north_m: float = 0.0) -> tuple[Path, int]:
     """The ArduPilot fixture with an RL_EST record after each radio range, as the service writes
-    them: ranges paired with PoseHistory.at(range time), TargetTracker, estimate_record on link 2.
+    them: ranges paired with PoseHistory.at(range time), TargetModelSet (as the service), estimate_record
+    on link 2.
     Built here independently of replay.py. Returns the path and the number of RL_EST records."""
-    tracker = TargetTracker(RECORDING_ESTIMATOR)
+    tracker = TargetModelSet(RECORDING_ESTIMATOR)
     poses = PoseHistory()
     source = mm.RangeSource(1, 158, 7)
     packer = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)

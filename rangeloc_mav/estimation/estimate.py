@@ -16,6 +16,8 @@ class Estimate:
     healthy: the filter's numbers are sane; converged: one filter holds the estimate (not a bank of
     hypotheses), its position 1-sigma is below the configured radius and its ranges fit it.
     range_sigma_m: the range noise 1-sigma the estimator uses now (learned, estimation/noise.py), m.
+    target_q: the target model's acceleration noise q the estimate is made with (estimation/
+    model_set.py: the configured q or the steadier model's), m^2/s^3.
     """
 
     time_s: float
@@ -25,6 +27,7 @@ class Estimate:
     healthy: bool = True
     converged: bool = False
     range_sigma_m: float = math.nan
+    target_q: float = math.nan
 
     @property
     def position_sigma_m(self) -> float:

@@ -498,9 +498,11 @@ class RingBank:
 
     def process(
         self, z: float, sigma: float, observer: Geometry, time_s: float, gate: float
-    ) -> tuple[bool, float]:
+    ) -> tuple[bool, float, float | None]:
         """Predict all hypotheses to time_s and, unless every one gates the range out, update and
-        reweight them. Returns (accepted, smallest NIS)."""
+        reweight them. Returns (accepted, smallest NIS, the mixture's log-likelihood of the range:
+        ln sum_i w_i N(y_i; 0, S_i), each NIS clipped at the gate as TargetTracker's; None when no
+        hypothesis' is finite)."""
         if time_s < self.time_s:
             raise ValueError(f"cannot predict backwards (dt = {time_s - self.time_s} s)")
         if time_s > self.time_s:
@@ -511,10 +513,17 @@ class RingBank:
         if (h < 1e-9).any():  # RangeEKF.innovation: on top of the hypothesis, S = inf, NIS 0
             nis = np.where(h < 1e-9, 0.0, nis)
         best_nis = float(np.nanmin(nis)) if np.isfinite(nis).any() else math.inf
+        with np.errstate(divide="ignore", invalid="ignore"):
+            term = self.logw - 0.5 * (np.minimum(nis, gate) + _LN_2PI + np.log(lin[3]))  # (12)
+        term = term[np.isfinite(term)]
+        mixture = None
+        if term.size:
+            top = float(term.max())
+            mixture = top + math.log(float(np.exp(term - top).sum()))
         if not best_nis <= gate:
             # no hypothesis explains it: an outlier (or a bank that is wrong, which the tracker's
             # consecutive-rejection rule handles); the weights are left alone
-            return False, best_nis
+            return False, best_nis, mixture
         self.path.add((observer[0], observer[1]))
         _nis, loglik = self._update(z, sigma, observer, lin)
         logw = self.logw + loglik
@@ -526,7 +535,7 @@ class RingBank:
             self.x, self.P = self.x[keep], self.P[keep]
             logw = logw[keep]
         self.logw = logw - math.log(np.exp(logw).sum())
-        return True, best_nis
+        return True, best_nis, mixture
 
     # --- what the tracker reads --------------------------------------------------------------
 

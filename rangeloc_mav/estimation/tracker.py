@@ -69,12 +69,16 @@ class TrackerUpdate:
     rejection: why not, when not accepted.
     estimate: the estimate after this call (None only before any usable estimate exists).
     reinitialised: the filter was restarted on this call (not set for the very first start).
+    loglik: ln p(range | the ranges before it) under the filter's (or bank's) prediction, with the
+    NIS clipped at the gate, Eq. (12) of ekf.py; None when this range started a filter or was not a
+    measurement. What the target model set (model_set.py) weighs the models by.
     """
 
     accepted: bool
     rejection: Rejection | None
     estimate: Estimate | None
     reinitialised: bool
+    loglik: float | None = None
 
 
 class TargetTracker:
@@ -111,6 +115,7 @@ class TargetTracker:
         self.reinitialisations = 0
         self.starts = 0  # every (re)start of a filter or bank, the hover's included: a new track
         self.last_reinit_reason: str | None = None
+        self._loglik: float | None = None  # TrackerUpdate.loglik of the range being processed
 
     # --- state --------------------------------------------------------------------------------
 
@@ -179,6 +184,7 @@ class TargetTracker:
             healthy=healthy,
             converged=converged,
             range_sigma_m=self.config.sigma_r * self.noise.scale,
+            target_q=self.config.q,
         )
 
     def mean_nis(self) -> float | None:
@@ -219,6 +225,7 @@ class TargetTracker:
         gets the target altitude's uncertainty folded in, (R3). With `range_geometry: horizontal`
         the observer's down is ignored: the range is the distance in the plane."""
         cfg = self.config
+        self._loglik = None  # this range's, once a filter has predicted it
         reason = check_range(m, cfg.min_range, cfg.max_range)
         if reason is None and not all(math.isfinite(c) for c in observer_position):
             reason = "observer position not finite"
@@ -254,14 +261,16 @@ class TargetTracker:
             elif bank.moved:  # set off at once: split the velocity prior (RingBank.split_velocity)
                 bank.split_velocity(obs)
         if self._bank is not None:
-            ok, nis = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
+            ok, nis, self._loglik = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
             health = self._bank.health(cfg.max_position_sigma) if ok else None
         else:
             assert self._ekf is not None
             if self._shadow is not None and self._shadow_accepts(m, sigma, obs):
                 return self._revert(m)
             self._ekf.predict(m.time_s)
-            ok, nis, _ = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            ok, nis, loglik = self._ekf.update(m.range_m, sigma, obs, self.gate)
+            # (12) with the NIS clipped at the gate: an outlier costs every model alike
+            self._loglik = float(loglik + 0.5 * (nis - self.gate) if nis > self.gate else loglik)
             if ok and self._batch is not None:
                 self._refine(m, sigma, obs)
             health = self._ekf.health(cfg.max_position_sigma) if ok else None
@@ -308,12 +317,12 @@ class TargetTracker:
                         return self._start(m, obs, sigma, cfg.init.reinit_mode, why)
                     self._widen(m, why)
                     self.accepted += 1
-                    return TrackerUpdate(True, None, self._estimate(None), True)
+                    return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
         self.accepted += 1
         est = self._estimate(None)
         if est is not None and est.converged and self._bank is None and self._converged_since == math.inf:
             self._converged_since = m.time_s
-        return TrackerUpdate(True, None, est, False)
+        return TrackerUpdate(True, None, est, False, self._loglik)
 
     def _can_inflate(self, time_s: float) -> bool:
         """Inflate only a filter that had earned it: one that tracked on its own (accepting the
@@ -399,7 +408,7 @@ class TargetTracker:
         if not ok:
             return self._start(m, obs, sigma, self.config.init.reinit_mode, "too many consecutive rejections")
         self.accepted += 1
-        return TrackerUpdate(True, None, self._estimate(None), True)
+        return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
 
     def _shadow_accepts(self, m: RangeMeasurement, sigma: float, obs: Geometry) -> bool:
         """Run the pre-inflation state on this range (gated); True once it has accepted
@@ -505,7 +514,7 @@ class TargetTracker:
         self.rejections_by_reason[rejection.reason] = self.rejections_by_reason.get(rejection.reason, 0) + 1
         if count_toward_reinit:
             self._consecutive_rejections += 1
-        return TrackerUpdate(False, rejection, self._estimate(None), False)
+        return TrackerUpdate(False, rejection, self._estimate(None), False, self._loglik)
 
     def _start(
         self, m: RangeMeasurement, obs: Geometry, sigma: float, mode: str,

@@ -270,8 +270,7 @@ def run_closed_loop(
             if holding:  # as the service does while it does not stream guidance: the first flown
                 loc.last_command = None  # heading turns from the vehicle's, not from dropped ones
             res = loc.step(RangeMeasurement(t, reading.range), own)
-            if not holding:
-                loc.refresh()  # as the service does, once the command has left
+            loc.refresh(plan_ahead=not holding)  # as the service does, once the command has left
             est = res.update.estimate
             if est is not None:
                 estimate[k] = (*est.position, *est.velocity)

@@ -45,7 +45,7 @@ from rangeloc_mav.config import (
 )
 from rangeloc_mav.estimation.estimate import Estimate
 from rangeloc_mav.estimation.measurements import RangeMeasurement
-from rangeloc_mav.estimation.tracker import TargetTracker
+from rangeloc_mav.estimation.model_set import TargetModelSet
 from rangeloc_mav.mavlink.messages import (
     MessageFilter,
     PositionEvent,
@@ -425,7 +425,7 @@ def replay_tlog(
         own_component=app.identity.component_id,
         use_covariance=_use_covariance(app) if use_covariance is None else use_covariance,
     )
-    tracker = TargetTracker(cfg)
+    tracker = TargetModelSet(cfg)  # the service's estimator (Localiser.tracker)
     history = PoseHistory()  # as the service builds it: the same holding and gap rules
     report = ReplayReport(path=str(path), range_source=source.label)
     rejections: dict[str, int] = {}
@@ -522,12 +522,13 @@ def _use_covariance(app: AppConfig) -> bool:
     return bool(getattr(app.range_source, "use_covariance", MessageFilter.use_covariance))
 
 
-def _step(tracker: TargetTracker, history: PoseHistory, m: RangeMeasurement, reject: Any) -> ReplayStep:
+def _step(tracker: TargetModelSet, history: PoseHistory, m: RangeMeasurement, reject: Any) -> ReplayStep:
     sigma = tracker.config.sigma_r if m.sigma_m is None else m.sigma_m
     pos = history.at(m.time_s)
     if pos is None:
         reject(NO_POSITION)
         return ReplayStep(m.time_s, m.range_m, sigma, None, False, tracker.estimate(), None)
+    tracker.catch_up()  # the prediction and the update from the same model
     prior = tracker.estimate_at(m.time_s)
     # the full NED position at the range's time: the tracker models the slant range
     upd = tracker.process(m, (pos.north, pos.east, pos.down))

@@ -358,9 +358,10 @@ _COV_INDEX = [(i, j) for i in range(4) for j in range(i, 4)]  # upper triangle, 
 
 # RL_EST data: 0 time_s, 1 north, 2 east, 3 v_north, 4 v_east,
 # 5..14 covariance of [n, e, vn, ve] upper triangle row-major (00 01 02 03 11 12 13 22 23 33),
-# 15 healthy (0/1), 16 converged (0/1), 17 position_sigma_m.
+# 15 healthy (0/1), 16 converged (0/1), 17 position_sigma_m, 18 range_sigma_m, 19 target_q
+# (NaN in records written before it was added).
 ESTIMATE_FIELDS = ("time_s", "north", "east", "vn", "ve", *(f"p{i}{j}" for i, j in _COV_INDEX),
-                   "healthy", "converged", "position_sigma_m", "range_sigma_m")
+                   "healthy", "converged", "position_sigma_m", "range_sigma_m", "target_q")
 
 # RL_CMD data, in this order (NaN when not applicable).
 DECISION_FIELDS = (
@@ -389,7 +390,8 @@ def estimate_record(est: Estimate) -> Any:
     cov = np.asarray(est.covariance, dtype=float)
     values = [est.time_s, est.position[0], est.position[1], est.velocity[0], est.velocity[1]]
     values += [cov[i, j] for i, j in _COV_INDEX]
-    values += [float(est.healthy), float(est.converged), est.position_sigma_m, est.range_sigma_m]
+    values += [float(est.healthy), float(est.converged), est.position_sigma_m]
+    values += [est.range_sigma_m, est.target_q]
     return _record(RL_EST, est.time_s, values)
 
 
@@ -436,7 +438,8 @@ def decode_estimate_record(msg: Any) -> Estimate | None:
         cov[i, j] = cov[j, i] = v[5 + k]
     return Estimate(time_s=msg.time_usec / 1e6, position=(v[1], v[2]), velocity=(v[3], v[4]), covariance=cov,
                     healthy=v[15] > 0.5, converged=v[16] > 0.5,
-                    range_sigma_m=v[18] if len(v) > 18 else math.nan)
+                    range_sigma_m=v[18] if len(v) > 18 else math.nan,
+                    target_q=v[19] if len(v) > 19 else math.nan)
 
 
 def decode_decision_record(msg: Any) -> DecisionRecord | None:

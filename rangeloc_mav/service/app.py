@@ -323,7 +323,9 @@ class Service:
                           # the range noise the estimator has learned (estimation/noise.py): a
                           # scale on each range's nominal sigma (sigma_r or the message's)
                           "range_noise_scale": tracker.noise.scale,
-                          "range_sigma_m": self.config.estimator.sigma_r * tracker.noise.scale},
+                          "range_sigma_m": self.config.estimator.sigma_r * tracker.noise.scale,
+                          # the target model the estimate is made with (estimation/model_set.py)
+                          "target_q": tracker.q, "target_model_switches": tracker.switches},
             "position_resets": dict(self.position_resets),
         }
 
@@ -485,8 +487,9 @@ class Service:
                                              restarted=restarted, settled=settled))
         if cmd is not None and velocity is not None and self.supervisor.stream == Stream.GUIDANCE:
             self._record_decision(cmd, velocity, m.range_m, pose)
-        if self.supervisor.stream == Stream.GUIDANCE:  # else the next step drops the command anyway
-            self.localiser.refresh()  # `plan` chooses the next step's turn now, beside the hot path
+        # beside the hot path: the estimator's other target model, and `plan`'s next turn while
+        # guidance streams (else the next step drops the command anyway)
+        self.localiser.refresh(plan_ahead=self.supervisor.stream == Stream.GUIDANCE)
 
     def _record_decision(self, cmd: Any, velocity: tuple[float, float], range_m: float, pose: Any) -> None:
         """A flown guidance decision: RL_CMD in the tlog, and the turn-rate counter."""
