@@ -8,6 +8,8 @@ Prints three figures on the same ranges (observer on a 40 m circle around the ta
 - TargetTracker.process end to end with the default EstimatorConfig and a prior start, after its
   batch window (steady state: check_range, predict, gate, update, health, the Estimate it returns),
   and the same for the first 5 s (the batch Gauss-Newton start runs on every range there);
+- TargetModelSet (the service's estimator: two trackers, estimation/model_set.py) on the same
+  ranges: process() on the hot path and catch_up() beside it;
 - TargetTracker.process with a `ring` start while the ring bank runs (24 hypotheses from the first
   range, pruned as the weights separate, until the bank collapses to one EKF).
 Run: python benchmarks/bench_ekf.py
@@ -23,6 +25,7 @@ import numpy as np
 from rangeloc_mav.config import EstimatorConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile
 from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.estimation.model_set import TargetModelSet
 from rangeloc_mav.estimation.tracker import TargetTracker
 from rangeloc_mav.evaluation.bench_ekf import DT as DT_S
 from rangeloc_mav.evaluation.bench_ekf import (
@@ -84,6 +87,34 @@ def bench_tracker(repeats: int = REPEATS, steps: int = STEPS, window: bool = Fal
     return statistics.median(runs)
 
 
+def bench_model_set(repeats: int = REPEATS, steps: int = STEPS) -> tuple[float, float]:
+    """TargetModelSet (the service's estimator) on bench_tracker's ranges after the batch window:
+    (us per process(), the leader alone on the hot path; us per catch_up(), the other model
+    beside it), medians over repeats."""
+    t, obs, z = _scenario(steps)
+    cfg = EstimatorConfig(q=Q, init=InitConfig(mode="prior", position=(3.0, -2.0), position_sigma=5.0,
+                                               velocity_sigma=1.0))
+    n_window = round(cfg.batch_window / (t[1] - t[0])) + 1
+    ms = [RangeMeasurement(float(a), float(b)) for a, b in zip(t, z, strict=True)]
+    observers = [(float(a), float(b), 0.0) for a, b in obs]
+    hot, beside = [], []
+    for _ in range(repeats):
+        models = TargetModelSet(cfg)
+        for i in range(n_window):
+            models.process(ms[i], observers[i])
+            models.catch_up()
+        h = b = 0.0
+        for i in range(n_window, steps):
+            t0 = time.perf_counter()
+            models.process(ms[i], observers[i])
+            t1 = time.perf_counter()
+            models.catch_up()
+            h, b = h + t1 - t0, b + time.perf_counter() - t1
+        hot.append(h / (steps - n_window) * 1e6)
+        beside.append(b / (steps - n_window) * 1e6)
+    return statistics.median(hot), statistics.median(beside)
+
+
 def bench_ring_bank(repeats: int = REPEATS) -> tuple[float, float, float, int]:
     """TargetTracker.process with the default config and a `ring` start, timed per call while the
     ring bank runs (the observer flies straight for 3 s, so the bank keeps its mirror hypotheses,
@@ -129,6 +160,9 @@ def main() -> None:
     print(f"TargetTracker.process, default config, after the batch window: {tracker:.1f} us/step "
           f"(goal <= {EKF_GOAL_US:.0f}: {'met' if tracker <= EKF_GOAL_US else 'MISSED'})")
     print(f"TargetTracker.process during the 5 s batch start: {bench_tracker(window=True):.1f} us/step")
+    hot, beside = bench_model_set()
+    print(f"TargetModelSet (the service's estimator), after the batch window: process {hot:.1f} us/step "
+          f"on the hot path, catch_up {beside:.1f} us/step beside it")
     mean, p99, hyp, calls = bench_ring_bank()
     print(f"TargetTracker.process while the ring bank runs (ring start): {mean:.0f} us/step mean, "
           f"p99 {p99:.0f} us ({calls} ranges until the collapse, {hyp:.1f} hypotheses on average)")

@@ -35,7 +35,7 @@ guidance:
   altitude: 15.0                 # m above home, held by a P controller on the down velocity
 
 estimator:
-  q: 0.05                        # m^2/s^3, target acceleration noise
+  q: 0.05                        # m^2/s^3, target acceleration noise at its worst (q/10 runs too)
   sigma_r: 1.0                   # m, range noise when DISTANCE_SENSOR carries no covariance
   init: {mode: ring}             # start from the first range alone (no prior on the target)
 

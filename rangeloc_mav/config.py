@@ -223,7 +223,7 @@ class InitConfig:
 class EstimatorConfig:
     """The range-only EKF (constant-velocity target, white-noise acceleration)."""
 
-    q: float = 0.05  # m^2/s^3, white-noise acceleration spectral density
+    q: float = 0.05  # m^2/s^3, target acceleration noise at its worst (a q/10 model runs too: model_set.py)
     sigma_r: float = 1.0  # m, range noise prior when the message carries none (learned online)
     gate_probability: float = 0.9999  # chi-square(1) quantile for the NIS gate
     max_consecutive_rejections: int = 20  # then the filter, not the sensor, is wrong: re-initialise

@@ -64,24 +64,24 @@ class Command:
 @dataclass(frozen=True, slots=True)
 class _Flown:
     """The last step as refresh() needs it: its problem and command, the estimate's velocity (m/s),
-    the time since the step before (s), and the tracker's start count then."""
+    the time since the step before (s), and the estimator's track then (_track)."""
 
     problem: GuidanceProblem
     command: Command
     target_velocity: tuple[float, float]
     interval_s: float
-    starts: int
+    track: tuple[int, int]
 
 
 @dataclass(frozen=True, slots=True)
 class _TurnAhead:
     """A turn rate (rad/s) chosen by refresh() for one step: the one after `after`, due one interval
-    (s) after it, on the track of the tracker's `starts`-th start."""
+    (s) after it, on the estimator's `track` (_track)."""
 
     after: Command
     interval_s: float
     rate: float
-    starts: int
+    track: tuple[int, int]
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,16 +199,21 @@ class Localiser:
             limited=clear.limited,
         )
         self.last_command = command
-        self._flown = _Flown(problem, command, est.velocity, interval, self.tracker.starts)
+        self._flown = _Flown(problem, command, est.velocity, interval, self._track())
         return StepResult(update, command)
 
     def _is_due(self, ahead: _TurnAhead | None, last: Command | None, time_s: float) -> bool:
         """Was `ahead` chosen for this step: right after the command it followed (not one the caller
         dropped), about one interval later (not after a lost range, nor a burst), on the same track
-        (no restart in between, nor on this range)?"""
+        (no restart nor change of target model in between, nor on this range)?"""
         return (ahead is not None and last is ahead.after
                 and abs(time_s - ahead.after.time_s - ahead.interval_s) < 0.5 * ahead.interval_s
-                and self.tracker.starts == ahead.starts)
+                and self._track() == ahead.track)
+
+    def _track(self) -> tuple[int, int]:
+        """What the estimate is made on: the estimator's start count and its target model's (a
+        turn planned on one model's bank is not flown on the other's)."""
+        return self.tracker.starts, self.tracker.switches
 
     def refresh(self, plan_ahead: bool = True) -> None:
         """Beside the hot path, after the last step's command has left: the estimator's other target
@@ -216,10 +221,11 @@ class Localiser:
         ahead chooses the next step's turn rate now, on the problem predicted one interval on (the
         observer along the command, each hypothesis and the estimate along their own velocities;
         the interval is the last one between ranges). Optional: without it, the next step() does
-        both (the results are the same)."""
+        both, on the hot path."""
         self.tracker.catch_up()
         flown, self._flown = self._flown, None
-        if not plan_ahead or self._plan_ahead is None or flown is None or flown.problem.hypotheses is None:
+        if (not plan_ahead or self._plan_ahead is None or flown is None or flown.problem.hypotheses is None
+                or self._track() != flown.track):  # a new track, or the other model's bank: not this one
             return  # nothing to plan over (no ring bank): the next step is band's, and cheap
         p, command, h = flown.problem, flown.command, flown.interval_s
         v_obs = np.array(command.velocity)
@@ -235,4 +241,4 @@ class Localiser:
             prev_heading=command.heading, dt=dt, hypotheses=hyp, planned_turn_rate=None)
         rate = self._plan_ahead(nxt)
         if rate is not None:
-            self._ahead = _TurnAhead(command, h, rate, flown.starts)
+            self._ahead = _TurnAhead(command, h, rate, flown.track)

@@ -18,6 +18,7 @@ from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, chi2_1_quantile, process_noise, transition
 from rangeloc_mav.estimation.initiator import VELOCITY_SPLIT_SIGMA, RingBank, velocity_split
 from rangeloc_mav.estimation.measurements import RangeMeasurement
+from rangeloc_mav.estimation.model_set import TargetModelSet
 from rangeloc_mav.estimation.tracker import GATE_REASON, TargetTracker
 from rangeloc_mav.evaluation.nees import (
     NeesRun,
@@ -529,7 +530,7 @@ def test_outliers_raise_final_rmse_by_at_most_20_percent() -> None:
     assert all(tr.reinitialisations == 0 for tr in trackers)
 
 
-def _tracker(run: NeesRun) -> TargetTracker:
+def _tracker(run: NeesRun) -> TargetModelSet:
     assert isinstance(run.filter, TrackerFilter)
     return run.filter.tracker
 

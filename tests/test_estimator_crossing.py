@@ -116,4 +116,9 @@ def test_monitor_off_keeps_the_old_behaviour() -> None:
     from rangeloc_mav.evaluation.closed_loop import estimator_config
     ecfg = dataclasses.replace(estimator_config(sc), consistency_window=0)
     rec = run_closed_loop(sc, "band", run_seed(0, 37), estimator=ecfg)
-    assert rec.error_m[-1] > 20.0  # the failure the monitor removes is real (42.8 m)
+    # the failure the monitor removes is real: confidently wrong at 12 s (measured 86 m off with a
+    # 1-sigma of 1.6 m), until a run of rejections restarts it at 13 s; with the monitor, restarted
+    # by 8 s (the test above). Before the target model set: still 42.8 m off at 16 s.
+    sigma = math.sqrt(rec.covariance[120, 0, 0] + rec.covariance[120, 1, 1])
+    assert rec.time_s[120] == pytest.approx(12.0)
+    assert rec.error_m[120] > 20.0 and rec.error_m[120] > 4.0 * sigma

@@ -98,6 +98,54 @@ def test_counters_are_the_leaders_counted_once() -> None:
     assert models.switches >= 1 and models.starts == 1 and models.reinitialisations == 0
 
 
+def test_the_steady_estimate_claims_only_what_the_configured_q_allows() -> None:
+    """(M3): while the steadier model leads, the estimate is its state with the configured model's
+    covariance widened by their difference (issue 3's NEES runs check that it is consistent)."""
+    models = TargetModelSet(CONFIG)
+    _fly(models, _straight, 40.0)
+    est, configured, steady = models.estimate(), models.models[0].estimate(), models.models[1].estimate()
+    assert models.lead == 1 and est is not None and configured is not None and steady is not None
+    assert est.position == steady.position and est.velocity == steady.velocity
+    d = np.subtract([*steady.position, *steady.velocity], [*configured.position, *configured.velocity])
+    np.testing.assert_allclose(est.covariance, configured.covariance + np.outer(d, d), rtol=1e-12)
+    print(f"position sigma: steady model {steady.position_sigma_m:.3f} m, configured "
+          f"{configured.position_sigma_m:.3f} m, the estimate {est.position_sigma_m:.3f} m")
+    assert steady.position_sigma_m < 0.9 * configured.position_sigma_m <= est.position_sigma_m
+
+
+def _dash(t: float) -> tuple[float, float]:
+    """As _straight, but a 10 m/s dash east from 20 to 23 s."""
+    n, e = _straight(t)
+    return (n, e + 10.0 * min(max(t - 20.0, 0.0), 3.0))
+
+
+def test_a_switch_onto_a_track_restarted_while_following_is_a_restart() -> None:
+    """The dash makes the steadier model fit badly while the configured one leads: it restarts on
+    its own, and leads again later. That switch is a new track to whoever reads the estimate:
+    counted as a re-initialisation and a start, and the next update says so."""
+    models = TargetModelSet(CONFIG)
+    noise = np.random.default_rng(7).normal(0.0, 1.0, 801)
+    reasons, flagged, counted = [], set(), set()
+    for k in range(801):
+        t = k * DT
+        o, p = _observer(t), _dash(t)
+        r0 = models.reinitialisations
+        up = models.process(RangeMeasurement(t, math.hypot(p[0] - o[0], p[1] - o[1]) + noise[k]), o)
+        r1 = models.reinitialisations
+        models.catch_up()
+        if up.reinitialised:
+            flagged.add(k)
+        if r1 > r0:  # the leader's own restart
+            counted.add(k)
+        if models.reinitialisations > r1:  # a switch onto a restarted track: the next update says so
+            counted.add(k + 1)
+            reasons.append(models.last_reinit_reason)
+    print(f"{models.switches} switches, re-initialisations {models.reinitialisations}: {reasons}")
+    assert reasons and all(r.startswith("target model switched to a track restarted") for r in reasons)
+    assert counted <= flagged  # each one reported (an inflation is reported too, not counted)
+    assert models.starts == 1 + models.reinitialisations
+
+
 def test_a_gated_range_costs_both_models_alike() -> None:
     """TrackerUpdate.loglik clips the NIS at the gate: a 60 m outlier moves the score difference by
     less than a normal range does at most, not by thousands of nats."""

@@ -21,9 +21,21 @@ L_j + ln pi_j is the log posterior of model j, up to a constant, in a static mul
 estimator (Magill 1965; Bar-Shalom, Li & Kirubarajan 2001, sec. 11.6) whose likelihoods fade, so
 that a target that starts to manoeuvre after a long straight run takes over within a few seconds.
 The prior odds do not fade: a target is taken to go straight unless its ranges say otherwise.
-The steadier model leads from the first range. The leader is the estimator: its update, estimate
+The steadier model leads from the first range. The leader is the estimator: its update, state
 and bank are the ones returned, not a mixture of the two: the two may be in different phases (a
-ring bank and a single EKF), and guidance plans over one bank's hypotheses.
+ring bank and a single EKF), and guidance plans over one bank's hypotheses. Its covariance is not:
+
+    (M3) while the steadier model (1) leads:  x = x_1,  P = P_0 + (x_1 - x_0)(x_1 - x_0)^T
+
+P_1 holds only if the target does not accelerate, and ranges tell that late: a tangential error
+shows in them only once the path turns it radial. If the target does accelerate as configured, x_0
+is the best estimate from the ranges, its error is orthogonal to any function of them, and so the
+error of x_1 has covariance P_0 + E[(x_1 - x_0)(x_1 - x_0)^T]. If it does not, (M3) is
+conservative. So the estimate keeps the accuracy the steadier model buys and claims only what
+the user's q allows. Measured on issue 3's closed-loop NEES runs (evaluation/nees.py law_run, the
+target accelerating at the configured q, 40 runs after 5 s): with P_1, mean NEES 14.5 and no step
+inside the 95% band; with (M3) 3.68 and 90% (one tracker: 3.81, 92%). `converged` follows (M3)'s
+sigma; `healthy` is the leader's.
 
 The leader runs in process(), on the hot path. The other model runs in catch_up(), beside it:
 Localiser.refresh calls it after the command has left, and process() calls it first if nobody did.
@@ -34,13 +46,19 @@ Counters (accepted, rejected, rejections_by_reason, reinitialisations, starts) a
 counted from the leader's updates. A change of leader is neither a start nor a re-initialisation:
 both models follow the same target on the same ranges, and while both still run a ring bank (where
 the scores are closest and the leader changes most) their banks differ only in how fast the
-hypotheses' covariances grow. So a turn that `plan` chose ahead on the old leader's bank is kept.
+hypotheses' covariances grow. Two exceptions make it one. A model that restarted on its own while
+it followed (its ranges fitted it badly) leads a track nobody has seen start: the switch onto it
+counts as a re-initialisation, and the next update says so. When both models start on the same
+range (a restart of the target, the clock going back), the scores start again too, and the
+steadier model leads, as at the first range.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+
+import numpy as np
 
 from rangeloc_mav.config import EstimatorConfig
 from rangeloc_mav.estimation.ekf import RangeEKF
@@ -85,6 +103,9 @@ class TargetModelSet:
         self.switches = 0
         self._scored_at = math.nan
         self._leader_loglik: float | None = None
+        self._leader_started = False  # the leader started a track on the pending range
+        self._started_alone = [False, False]  # a model's track started while it followed
+        self._announce_restart = False  # the next update is a re-initialisation (a switch onto one)
         self._pending: tuple[RangeMeasurement, tuple[float, float, float]] | None = None
         self.accepted = 0
         self.rejected = 0
@@ -125,10 +146,25 @@ class TargetModelSet:
         return self.leader.bank
 
     def estimate(self) -> Estimate | None:
-        return self.leader.estimate()
+        return self._widened(self.leader.estimate())
 
     def estimate_at(self, time_s: float) -> Estimate | None:
-        return self.leader.estimate_at(time_s)
+        return self._widened(self.leader.estimate_at(time_s))
+
+    def _widened(self, estimate: Estimate | None) -> Estimate | None:
+        """(M3): the steadier model's estimate with the configured model's covariance, widened by
+        their difference (on the hot path the configured model is one range behind: predicted)."""
+        if estimate is None or self.lead == 0:
+            return estimate
+        configured = self.models[0].estimate_at(estimate.time_s)
+        if configured is None:
+            return estimate
+        d = (np.array([*estimate.position, *estimate.velocity])
+             - np.array([*configured.position, *configured.velocity]))
+        p = configured.covariance + np.outer(d, d)  # (M3)
+        sigma = math.sqrt(max(p[0, 0] + p[1, 1], 0.0))
+        return dataclasses.replace(estimate, covariance=p,
+                                   converged=estimate.converged and sigma < self.config.converged_radius)
 
     def mean_nis(self) -> float | None:
         return self.leader.mean_nis()
@@ -141,6 +177,11 @@ class TargetModelSet:
         leader = self.leader
         reinits, starts = leader.reinitialisations, leader.starts
         update = leader.process(m, observer_position)
+        if update.estimate is not None and self.lead == 1:
+            update = dataclasses.replace(update, estimate=self._widened(update.estimate))
+        if self._announce_restart:
+            self._announce_restart = False
+            update = dataclasses.replace(update, reinitialised=True)
         if update.accepted:
             self.accepted += 1
         else:
@@ -151,6 +192,7 @@ class TargetModelSet:
             self.reinitialisations += leader.reinitialisations - reinits
             self.last_reinit_reason = leader.last_reinit_reason
         self.starts += leader.starts - starts
+        self._leader_started = leader.starts != starts
         self._leader_loglik = update.loglik
         self._pending = (m, observer_position)
         return update
@@ -162,7 +204,16 @@ class TargetModelSet:
         m, observer_position = self._pending
         self._pending = None
         other = 1 - self.lead
-        mine, theirs = self._leader_loglik, self.models[other].process(m, observer_position).loglik
+        follower = self.models[other]
+        starts = follower.starts
+        mine, theirs = self._leader_loglik, follower.process(m, observer_position).loglik
+        if follower.starts != starts:
+            if self._leader_started:  # a new track for both: as at the first range
+                self.scores, self._scored_at = [0.0, 0.0], math.nan
+                self._started_alone = [False, False]
+                self._switch(1)
+                return
+            self._started_alone[other] = True
         if mine is None or theirs is None or not math.isfinite(mine + theirs):
             return  # a range that (re)started a model, or was not a measurement: no evidence
         loglik = (mine, theirs) if self.lead == 0 else (theirs, mine)
@@ -171,5 +222,17 @@ class TargetModelSet:
         self._scored_at = m.time_s
         self.scores = [fade * s + ll for s, ll in zip(self.scores, loglik, strict=True)]  # (M1)
         if self.scores[other] + _LOG_PRIOR[other] > self.scores[self.lead] + _LOG_PRIOR[self.lead]:  # (M2)
-            self.lead = other
-            self.switches += 1
+            self._switch(other)
+
+    def _switch(self, lead: int) -> None:
+        if lead == self.lead:
+            return
+        self.lead = lead
+        self.switches += 1
+        if self._started_alone[lead]:  # its track is new to whoever reads the estimate
+            self._started_alone[lead] = False
+            self.starts += 1
+            self.reinitialisations += 1
+            self.last_reinit_reason = ("target model switched to a track restarted while it followed: "
+                                       f"{self.leader.last_reinit_reason}")
+            self._announce_restart = True

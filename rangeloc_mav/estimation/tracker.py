@@ -71,7 +71,9 @@ class TrackerUpdate:
     reinitialised: the filter was restarted on this call (not set for the very first start).
     loglik: ln p(range | the ranges before it) under the filter's (or bank's) prediction, with the
     NIS clipped at the gate, Eq. (12) of ekf.py; None when this range started a filter or was not a
-    measurement. What the target model set (model_set.py) weighs the models by.
+    measurement (it is set on a range that inflated the filter, and NaN when the estimate sits on
+    the observer). What the target model set (model_set.py) weighs the models by; it skips None and
+    NaN.
     """
 
     accepted: bool
@@ -269,7 +271,7 @@ class TargetTracker:
                 return self._revert(m)
             self._ekf.predict(m.time_s)
             ok, nis, loglik = self._ekf.update(m.range_m, sigma, obs, self.gate)
-            # (12) with the NIS clipped at the gate: an outlier costs every model alike
+            # (12) with the NIS clipped at the gate: an outlier costs every model about alike
             self._loglik = float(loglik + 0.5 * (nis - self.gate) if nis > self.gate else loglik)
             if ok and self._batch is not None:
                 self._refine(m, sigma, obs)

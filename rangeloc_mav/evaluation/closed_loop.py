@@ -271,7 +271,7 @@ def run_closed_loop(
                 loc.last_command = None  # heading turns from the vehicle's, not from dropped ones
             res = loc.step(RangeMeasurement(t, reading.range), own)
             loc.refresh(plan_ahead=not holding)  # as the service does, once the command has left
-            est = res.update.estimate
+            est = loc.tracker.estimate()  # as the service logs it: both target models have the range
             if est is not None:
                 estimate[k] = (*est.position, *est.velocity)
                 covariance[k] = est.covariance

@@ -11,7 +11,7 @@ and the prior drawn from itself, so any excess of the NEES over the state's 4 do
   at 5.83 m/s, heading 0.54 rad.
 
 A run's filter is anything with `step(t, z, observer, truth) -> (x, P)` (z None: no range, predict
-only): the tracker as the service runs it (`TrackerFilter`), a bare RangeEKF (`BareEKF`), or the
+only): the estimator as the service runs it (`TrackerFilter`), a bare RangeEKF (`BareEKF`), or the
 linear filter linearised at the true position (`TruthLinearisedKF`, the exact filter for a path
 that does not depend on the estimate, so consistent by construction).
 """
@@ -29,7 +29,7 @@ import numpy as np
 from rangeloc_mav.config import EstimatorConfig, InitConfig
 from rangeloc_mav.estimation.ekf import RangeEKF, process_noise, transition
 from rangeloc_mav.estimation.measurements import RangeMeasurement
-from rangeloc_mav.estimation.tracker import TargetTracker
+from rangeloc_mav.estimation.model_set import TargetModelSet
 from rangeloc_mav.guidance import optimal_heading
 
 DT = 0.1  # s, range and guidance period
@@ -73,19 +73,26 @@ class NeesFilter(Protocol):
 
 
 class TrackerFilter:
-    """The TargetTracker with a `prior` start at x0 +- the prior sigmas, q as given."""
+    """The estimator as the service runs it (TargetModelSet, estimation/model_set.py) with a `prior`
+    start at x0 +- the prior sigmas, q as given; the other model catches up after each step, as
+    Localiser.refresh does after the command has left."""
 
     def __init__(self, x0: np.ndarray, q: float, pos_sigma: float = PRIOR_POS, vel_sigma: float = PRIOR_VEL,
                  sigma_r: float = SIGMA_R) -> None:
         init = InitConfig(mode="prior", position=(float(x0[0]), float(x0[1])), position_sigma=pos_sigma,
                           velocity=(float(x0[2]), float(x0[3])), velocity_sigma=vel_sigma)
         # sigma_r: the noise the tracker is told (the prior of the noise it learns, estimation/noise.py)
-        self.tracker = TargetTracker(EstimatorConfig(init=init, q=q, sigma_r=sigma_r))
+        self.tracker = TargetModelSet(EstimatorConfig(init=init, q=q, sigma_r=sigma_r))
 
     def step(self, t: float, z: float | None, observer: tuple[float, float], truth: np.ndarray,
              ) -> tuple[np.ndarray, np.ndarray]:
         tr = self.tracker
-        e = tr.estimate_at(t) if z is None else tr.process(RangeMeasurement(t, z), (*observer, 0.0)).estimate
+        if z is None:
+            e = tr.estimate_at(t)
+        else:  # the estimate as the service logs it: both target models have the range
+            tr.process(RangeMeasurement(t, z), (*observer, 0.0))
+            tr.catch_up()
+            e = tr.estimate()
         assert e is not None  # a prior start has an estimate from the first call
         return np.array([*e.position, *e.velocity]), e.covariance
 

@@ -528,11 +528,12 @@ def _step(tracker: TargetModelSet, history: PoseHistory, m: RangeMeasurement, re
     if pos is None:
         reject(NO_POSITION)
         return ReplayStep(m.time_s, m.range_m, sigma, None, False, tracker.estimate(), None)
-    tracker.catch_up()  # the prediction and the update from the same model
-    prior = tracker.estimate_at(m.time_s)
+    prior = tracker.estimate_at(m.time_s)  # both models have every range before this one (below)
     # the full NED position at the range's time: the tracker models the slant range
     upd = tracker.process(m, (pos.north, pos.east, pos.down))
-    return ReplayStep(m.time_s, m.range_m, sigma, (pos.north, pos.east), upd.accepted, upd.estimate, prior,
+    tracker.catch_up()  # as the service's refresh: it logs the estimate with the range in both models
+    est = None if upd.estimate is None else tracker.estimate()
+    return ReplayStep(m.time_s, m.range_m, sigma, (pos.north, pos.east), upd.accepted, est, prior,
                       observer_down=pos.down)
 
 

@@ -157,6 +157,7 @@ class Service:
         self.reinit_reasons: Counter[str] = Counter()
         self._reinits_seen = 0  # the tracker's reinitialisations already in reinit_reasons
         self._reinits_before = 0  # reinitialisations of trackers before the last origin restart
+        self._switches_before = 0  # target model switches of trackers before it
         self._estimator_restarted = False  # an origin restart the supervisor has not heard of yet
         self._last_reinit_reason: str | None = None
 
@@ -325,7 +326,8 @@ class Service:
                           "range_noise_scale": tracker.noise.scale,
                           "range_sigma_m": self.config.estimator.sigma_r * tracker.noise.scale,
                           # the target model the estimate is made with (estimation/model_set.py)
-                          "target_q": tracker.q, "target_model_switches": tracker.switches},
+                          "target_q": tracker.q,
+                          "target_model_switches": self._switches_before + tracker.switches},
             "position_resets": dict(self.position_resets),
         }
 
@@ -397,6 +399,7 @@ class Service:
                     if latest is not None else math.nan, s.time_s)
         self._count_reinits()
         self._reinits_before += self.localiser.tracker.reinitialisations + 1
+        self._switches_before += self.localiser.tracker.switches
         self._reinits_seen = 0
         self.reinit_reasons["position origin moved"] += 1
         self._last_reinit_reason = "position origin moved"
@@ -477,8 +480,6 @@ class Service:
                               -self.config.estimator.target_altitude - pose.down)
         elif up.rejection is not None:
             self.ranges_rejected[up.rejection.reason] += 1
-        if est is not None:
-            self._record(mm.estimate_record(est))
         valid = est is not None and est.healthy
         restarted, self._estimator_restarted = up.reinitialised or self._estimator_restarted, False
         exit_sigma = TRACKING_EXIT_FACTOR * self.config.estimator.converged_radius
@@ -490,6 +491,9 @@ class Service:
         # beside the hot path: the estimator's other target model, and `plan`'s next turn while
         # guidance streams (else the next step drops the command anyway)
         self.localiser.refresh(plan_ahead=self.supervisor.stream == Stream.GUIDANCE)
+        if est is not None:  # the estimate once both target models have the range (model_set.py)
+            logged = self.localiser.tracker.estimate()
+            self._record(mm.estimate_record(est if logged is None else logged))
 
     def _record_decision(self, cmd: Any, velocity: tuple[float, float], range_m: float, pose: Any) -> None:
         """A flown guidance decision: RL_CMD in the tlog, and the turn-rate counter."""
