@@ -61,15 +61,23 @@ def bench_default_ekf(repeats: int = REPEATS, steps: int = STEPS) -> float:
     return statistics.median(runs)
 
 
-def bench_tracker(repeats: int = REPEATS, steps: int = STEPS, window: bool = False) -> float:
-    """us per TargetTracker.process with the default config and a prior start; `window`: only the
-    first batch_window seconds (batch start), else the steps after it."""
+def _prior_start_ranges(steps: int) -> tuple[EstimatorConfig, int, list[RangeMeasurement],
+                                              list[tuple[float, float, float]]]:
+    """The default config with a prior start, the batch window's length in steps, and the circle's
+    ranges and observer positions."""
     t, obs, z = _scenario(steps)
     cfg = EstimatorConfig(q=Q, init=InitConfig(mode="prior", position=(3.0, -2.0), position_sigma=5.0,
                                                velocity_sigma=1.0))
     n_window = round(cfg.batch_window / (t[1] - t[0])) + 1
     ms = [RangeMeasurement(float(a), float(b)) for a, b in zip(t, z, strict=True)]
     observers = [(float(a), float(b), 0.0) for a, b in obs]
+    return cfg, n_window, ms, observers
+
+
+def bench_tracker(repeats: int = REPEATS, steps: int = STEPS, window: bool = False) -> float:
+    """us per TargetTracker.process with the default config and a prior start; `window`: only the
+    first batch_window seconds (batch start), else the steps after it."""
+    cfg, n_window, ms, observers = _prior_start_ranges(steps)
     runs = []
     for _ in range(repeats):
         tr = TargetTracker(cfg)
@@ -91,12 +99,7 @@ def bench_model_set(repeats: int = REPEATS, steps: int = STEPS) -> tuple[float, 
     """TargetModelSet (the service's estimator) on bench_tracker's ranges after the batch window:
     (us per process(), the leader alone on the hot path; us per catch_up(), the other model
     beside it), medians over repeats."""
-    t, obs, z = _scenario(steps)
-    cfg = EstimatorConfig(q=Q, init=InitConfig(mode="prior", position=(3.0, -2.0), position_sigma=5.0,
-                                               velocity_sigma=1.0))
-    n_window = round(cfg.batch_window / (t[1] - t[0])) + 1
-    ms = [RangeMeasurement(float(a), float(b)) for a, b in zip(t, z, strict=True)]
-    observers = [(float(a), float(b), 0.0) for a, b in obs]
+    cfg, n_window, ms, observers = _prior_start_ranges(steps)
     hot, beside = [], []
     for _ in range(repeats):
         models = TargetModelSet(cfg)

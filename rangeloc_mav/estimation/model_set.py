@@ -156,12 +156,12 @@ class TargetModelSet:
         their difference (on the hot path the configured model is one range behind: predicted)."""
         if estimate is None or self.lead == 0:
             return estimate
-        configured = self.models[0].estimate_at(estimate.time_s)
+        configured = self.models[0].state_at(estimate.time_s)
         if configured is None:
             return estimate
-        d = (np.array([*estimate.position, *estimate.velocity])
-             - np.array([*configured.position, *configured.velocity]))
-        p = configured.covariance + np.outer(d, d)  # (M3)
+        x0, p0 = configured
+        d = np.array([*estimate.position, *estimate.velocity]) - x0
+        p = p0 + np.outer(d, d)  # (M3)
         sigma = math.sqrt(max(p[0, 0] + p[1, 1], 0.0))
         return dataclasses.replace(estimate, covariance=p,
                                    converged=estimate.converged and sigma < self.config.converged_radius)

@@ -154,20 +154,32 @@ class TargetTracker:
             return self._estimate(None)
         return self._estimate(time_s)
 
-    def _estimate(self, time_s: float | None) -> Estimate | None:
+    def state_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """estimate_at's state and covariance alone (no health checks, no Estimate): for
+        TargetModelSet's (M3), on the hot path."""
+        return self._state(time_s if math.isfinite(time_s) else None)
+
+    def _state(self, time_s: float | None) -> tuple[np.ndarray, np.ndarray] | None:
         if self._bank is not None:
-            x, p = self._bank.estimate(time_s)
+            return self._bank.estimate(time_s)
+        if self._ekf is None:
+            return None
+        if time_s is None or time_s <= self._ekf.time_s:
+            return self._ekf.x.copy(), self._ekf.P.copy()
+        return self._ekf.predicted(time_s)
+
+    def _estimate(self, time_s: float | None) -> Estimate | None:
+        state = self._state(time_s)
+        if state is None:
+            return None
+        x, p = state
+        if self._bank is not None:
             t = self._bank.time_s
             healthy = self._bank.health(self.config.max_position_sigma) is None
-        elif self._ekf is not None:
-            t = self._ekf.time_s
-            if time_s is None or time_s <= t:
-                x, p = self._ekf.x.copy(), self._ekf.P.copy()
-            else:
-                x, p = self._ekf.predicted(time_s)
-            healthy = self._ekf.health(self.config.max_position_sigma) is None
         else:
-            return None
+            assert self._ekf is not None
+            t = self._ekf.time_s
+            healthy = self._ekf.health(self.config.max_position_sigma) is None
         if time_s is not None and time_s > t:
             t = time_s
         sigma2 = p[0, 0] + p[1, 1]
