@@ -3,6 +3,7 @@ ranges fit better leads, and the other runs beside the hot path without changing
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -111,6 +112,40 @@ def test_the_steady_estimate_claims_only_what_the_configured_q_allows() -> None:
     print(f"position sigma: steady model {steady.position_sigma_m:.3f} m, configured "
           f"{configured.position_sigma_m:.3f} m, the estimate {est.position_sigma_m:.3f} m")
     assert steady.position_sigma_m < 0.9 * configured.position_sigma_m <= est.position_sigma_m
+
+
+def test_the_widening_holds_converged_back_on_the_hot_path_too() -> None:
+    """(M3)'s sigma decides `converged`: with converged_radius between the steadier model's own sigma
+    (0.87 m) and the widened one (2.21 m), the steadier model alone is converged and the estimate is
+    not. The hot path's estimate (process() before catch_up(): the configured model predicted) is
+    widened too."""
+    models = TargetModelSet(dataclasses.replace(CONFIG, converged_radius=1.5))
+    _fly(models, _straight, 39.9)
+    o, p = _observer(40.0), _straight(40.0)
+    up = models.process(RangeMeasurement(40.0, math.hypot(p[0] - o[0], p[1] - o[1])), o)
+    hot, steady = up.estimate, models.models[1].estimate()
+    assert models.lead == 1 and hot is not None and steady is not None
+    assert steady.converged and steady.position_sigma_m < 1.5 < hot.position_sigma_m and not hot.converged
+    models.catch_up()
+    logged = models.estimate()
+    assert logged is not None and not logged.converged and logged.position_sigma_m > 1.5
+    loose = TargetModelSet(CONFIG)  # converged_radius 3 m: the widened sigma is inside it
+    _fly(loose, _straight, 40.0)
+    est = loose.estimate()
+    assert est is not None and est.converged
+
+
+def test_the_clock_going_back_restarts_both_models_and_the_steadier_one_leads() -> None:
+    """Both models start on the same range: the scores start again and the steadier model leads,
+    as at the first range; one re-initialisation, one more start."""
+    models = TargetModelSet(CONFIG)
+    _fly(models, _turning, 45.0)
+    assert models.lead == 0 and models.starts == 1 and models.reinitialisations == 0
+    o, p = _observer(5.0), _turning(5.0)
+    models.process(RangeMeasurement(5.0, math.hypot(p[0] - o[0], p[1] - o[1])), o)
+    models.catch_up()
+    assert models.lead == 1 and models.scores == [0.0, 0.0]
+    assert models.starts == 2 and models.reinitialisations == 1
 
 
 def _dash(t: float) -> tuple[float, float]:

@@ -33,22 +33,24 @@ is the best estimate from the ranges, its error is orthogonal to any function of
 error of x_1 has covariance P_0 + E[(x_1 - x_0)(x_1 - x_0)^T]. If it does not, (M3) is
 conservative. So the estimate keeps the accuracy the steadier model buys and claims only what
 the user's q allows. Measured on issue 3's closed-loop NEES runs (evaluation/nees.py law_run, the
-target accelerating at the configured q, 40 runs after 5 s): with P_1, mean NEES 14.5 and no step
-inside the 95% band; with (M3) 3.68 and 90% (one tracker: 3.81, 92%). `converged` follows (M3)'s
-sigma; `healthy` is the leader's.
+target accelerating at the configured q, after 5 s): with P_1, mean NEES 14.5 and no step inside
+the 95% band (40 runs); with (M3), the estimate after catch_up(), 92.4% and 3.85 (100 runs; the
+command-time estimate, the configured model predicted: 90%, 3.68 on 40). `converged` follows
+(M3)'s sigma; `healthy` is the leader's, unless (M3) is not finite.
 
-The leader runs in process(), on the hot path. The other model runs in catch_up(), beside it:
-Localiser.refresh calls it after the command has left, and process() calls it first if nobody did.
-A switch of leader takes effect there. The results are the same either way, and the hot path pays
-for one tracker only.
+The leader runs in process(), on the hot path, with the configured model's prediction for (M3).
+The other model's update runs in catch_up(), beside it: Localiser.refresh calls it after the
+command has left, and process() calls it first if nobody did. A switch of leader takes effect
+there. The results are the same either way.
 
 Counters (accepted, rejected, rejections_by_reason, reinitialisations, starts) are the set's own,
 counted from the leader's updates. A change of leader is neither a start nor a re-initialisation:
 both models follow the same target on the same ranges, and while both still run a ring bank (where
 the scores are closest and the leader changes most) their banks differ only in how fast the
 hypotheses' covariances grow. Two exceptions make it one. A model that restarted on its own while
-it followed (its ranges fitted it badly) leads a track nobody has seen start: the switch onto it
-counts as a re-initialisation, and the next update says so. When both models start on the same
+it followed (its ranges fitted it badly) leads a track nobody has seen start: a switch onto it
+within MEMORY_S of that start counts as a re-initialisation, and the next update says so (later,
+it has followed the same ranges for a whole memory, like any follower). When both models start on the same
 range (a restart of the target, the clock going back), the scores start again too, and the
 steadier model leads, as at the first range.
 """
@@ -104,7 +106,7 @@ class TargetModelSet:
         self._scored_at = math.nan
         self._leader_loglik: float | None = None
         self._leader_started = False  # the leader started a track on the pending range
-        self._started_alone = [False, False]  # a model's track started while it followed
+        self._started_alone = [math.nan, math.nan]  # when a model's track started while it followed
         self._announce_restart = False  # the next update is a re-initialisation (a switch onto one)
         self._pending: tuple[RangeMeasurement, tuple[float, float, float]] | None = None
         self.accepted = 0
@@ -153,7 +155,10 @@ class TargetModelSet:
 
     def _widened(self, estimate: Estimate | None) -> Estimate | None:
         """(M3): the steadier model's estimate with the configured model's covariance, widened by
-        their difference (on the hot path the configured model is one range behind: predicted)."""
+        their difference (on the hot path the configured model is one range behind: predicted).
+        While the configured model still runs a ring bank, its mixture covariance spans the
+        hypotheses it has not ruled out, so the steadier model's single EKF is not `converged`
+        until that bank collapses too: the larger q has not yet excluded them."""
         if estimate is None or self.lead == 0:
             return estimate
         configured = self.models[0].state_at(estimate.time_s)
@@ -162,9 +167,11 @@ class TargetModelSet:
         x0, p0 = configured
         d = np.array([*estimate.position, *estimate.velocity]) - x0
         p = p0 + np.outer(d, d)  # (M3)
-        sigma = math.sqrt(max(p[0, 0] + p[1, 1], 0.0))
-        return dataclasses.replace(estimate, covariance=p,
-                                   converged=estimate.converged and sigma < self.config.converged_radius)
+        if not np.isfinite(p).all():
+            return dataclasses.replace(estimate, healthy=False, converged=False)
+        widened = dataclasses.replace(estimate, covariance=p)
+        return dataclasses.replace(
+            widened, converged=estimate.converged and widened.position_sigma_m < self.config.converged_radius)
 
     def mean_nis(self) -> float | None:
         return self.leader.mean_nis()
@@ -177,7 +184,7 @@ class TargetModelSet:
         leader = self.leader
         reinits, starts = leader.reinitialisations, leader.starts
         update = leader.process(m, observer_position)
-        if update.estimate is not None and self.lead == 1:
+        if update.estimate is not None:
             update = dataclasses.replace(update, estimate=self._widened(update.estimate))
         if self._announce_restart:
             self._announce_restart = False
@@ -210,10 +217,10 @@ class TargetModelSet:
         if follower.starts != starts:
             if self._leader_started:  # a new track for both: as at the first range
                 self.scores, self._scored_at = [0.0, 0.0], math.nan
-                self._started_alone = [False, False]
-                self._switch(1)
+                self._started_alone = [math.nan, math.nan]
+                self._switch(1, m.time_s)
                 return
-            self._started_alone[other] = True
+            self._started_alone[other] = m.time_s
         if mine is None or theirs is None or not math.isfinite(mine + theirs):
             return  # a range that (re)started a model, or was not a measurement: no evidence
         loglik = (mine, theirs) if self.lead == 0 else (theirs, mine)
@@ -222,15 +229,17 @@ class TargetModelSet:
         self._scored_at = m.time_s
         self.scores = [fade * s + ll for s, ll in zip(self.scores, loglik, strict=True)]  # (M1)
         if self.scores[other] + _LOG_PRIOR[other] > self.scores[self.lead] + _LOG_PRIOR[self.lead]:  # (M2)
-            self._switch(other)
+            self._switch(other, m.time_s)
 
-    def _switch(self, lead: int) -> None:
+    def _switch(self, lead: int, time_s: float) -> None:
         if lead == self.lead:
             return
         self.lead = lead
         self.switches += 1
-        if self._started_alone[lead]:  # its track is new to whoever reads the estimate
-            self._started_alone[lead] = False
+        started, self._started_alone[lead] = self._started_alone[lead], math.nan
+        # Its track is new to whoever reads the estimate if it started within the scores' memory:
+        # older, it has followed the leader's ranges for a whole memory, like any other follower.
+        if time_s - started < MEMORY_S:  # False for NaN: no solo start
             self.starts += 1
             self.reinitialisations += 1
             self.last_reinit_reason = ("target model switched to a track restarted while it followed: "

@@ -68,7 +68,8 @@ class TrackerUpdate:
     accepted: the range was used (updated the filter or started it).
     rejection: why not, when not accepted.
     estimate: the estimate after this call (None only before any usable estimate exists).
-    reinitialised: the filter was restarted on this call (not set for the very first start).
+    reinitialised: the filter was restarted on this call (not set for the very first start);
+        from TargetModelSet also on the call after a switch onto a track restarted while it followed.
     loglik: ln p(range | the ranges before it) under the filter's (or bank's) prediction, with the
     NIS clipped at the gate, Eq. (12) of ekf.py; None when this range started a filter or was not a
     measurement (it is set on a range that inflated the filter, and NaN when the estimate sits on
@@ -157,7 +158,7 @@ class TargetTracker:
     def state_at(self, time_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """estimate_at's state and covariance alone (no health checks, no Estimate): for
         TargetModelSet's (M3), on the hot path."""
-        return self._state(time_s if math.isfinite(time_s) else None)
+        return self._state(time_s if math.isfinite(time_s) else None)  # as estimate_at
 
     def _state(self, time_s: float | None) -> tuple[np.ndarray, np.ndarray] | None:
         if self._bank is not None:

@@ -491,6 +491,7 @@ class Service:
         # beside the hot path: the estimator's other target model, and `plan`'s next turn while
         # guidance streams (else the next step drops the command anyway)
         self.localiser.refresh(plan_ahead=self.supervisor.stream == Stream.GUIDANCE)
+        self._count_reinits()  # a switch onto a restarted target model is counted in refresh
         if est is not None:  # the estimate once both target models have the range (model_set.py)
             logged = self.localiser.tracker.estimate()
             self._record(mm.estimate_record(est if logged is None else logged))
