@@ -295,7 +295,7 @@ class GuidanceConfig:
     speed: float = 8.0  # m/s, commanded ground speed (the law wants V_max, Lemma 2)
     max_turn_rate: float = 0.5  # rad/s
     period: float = 0.1  # s, nominal guidance period: target_step = v_target * period
-    orbit_radius: float = 30.0  # m, for strategy orbit
+    orbit_radius: float = 30.0  # m, strategy orbit, and the circle plan tracks on inside the band
     standoff_min: float = 15.0  # m, band strategy: inner edge of the range band
     range_max: float = 40.0  # m, band strategy: outer edge of the range band
     band_hysteresis: float = 2.0  # m, band strategy: no chattering at the edges

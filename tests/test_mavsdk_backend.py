@@ -152,7 +152,7 @@ def test_target_localised_turn_limit_and_tlog(autopilot: str, tmp_path: Path) ->
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
     assert "tracking" in r["states"]
     assert r["ranges_accepted"] > 100
-    # it flew the default, `plan` while the ring's hypotheses are apart and then band (RL_CMD family)
+    # it flew the default, `plan` while the ring's hypotheses are apart and then tracked (RL_CMD family)
     families = {d.family for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg))}
     assert FAMILY_CODES["plan"] in families and families - {FAMILY_CODES["plan"]}, families
     assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)

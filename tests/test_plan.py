@@ -1,4 +1,4 @@
-"""`plan` (guidance/plan.py): fly what separates the ring's hypotheses, keep clear of them, then band."""
+"""`plan` (guidance/plan.py): fly what separates the ring's hypotheses, keep clear of them, then track."""
 
 from __future__ import annotations
 
@@ -13,8 +13,14 @@ from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
 from rangeloc_mav.guidance.band import BandStrategy
 from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
-from rangeloc_mav.guidance.plan import PlanStrategy
-from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses
+from rangeloc_mav.guidance.plan import ORBIT_SPEED_RATIO, ORBIT_SPEED_RATIO_EXIT, PlanStrategy
+from rangeloc_mav.guidance.strategies import (
+    GuidanceProblem,
+    HeadingStrategy,
+    Hypotheses,
+    make_orbit,
+    orbit_course,
+)
 from rangeloc_mav.localiser import Localiser, OwnState
 from rangeloc_mav.resources import config_file
 
@@ -52,14 +58,91 @@ def test_clearance_excludes_the_primitive_that_flies_into_a_hypothesis() -> None
     assert closest >= 5.0, closest
 
 
-def test_without_hypotheses_it_is_band() -> None:
-    p = _problem(None)
+def test_resolved_outside_the_band_it_is_band() -> None:
+    """(T1): no hypotheses, or one dominating, and the estimate 58 m off (beyond range_max, 40 m):
+    band's close mode, decision for decision."""
+    far = (-50.0, -30.0)
+    p = GuidanceProblem(far, (0.0, 0.0), 0.0, 8.0, 0.1, 0.5)
     assert PlanStrategy(CFG)(p) == BandStrategy(CFG)(p)
-    dominant = Hypotheses(np.array([[-30.0, -20.0], [-30.0, 20.0]]), np.zeros((2, 2)), np.array([0.95, 0.05]))
-    assert PlanStrategy(CFG)(_problem(dominant)) == BandStrategy(CFG)(_problem(dominant))
+    assert PlanStrategy(CFG)(p).family == "band_close"
+    dominant = Hypotheses(np.array([far, [-50.0, 30.0]]), np.zeros((2, 2)), np.array([0.95, 0.05]))
+    q = _problem(dominant)
+    assert PlanStrategy(CFG)(q) == BandStrategy(CFG)(q)
 
 
-def test_closed_loop_ring_start_plans_then_bands_within_the_turn_limit() -> None:
+def _fly(strategy: HeadingStrategy, target_velocity: tuple[float, float], seconds: float = 40.0,
+         dt: float = 0.1) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Kinematic loop on the true target (no estimator): the observer 25 m north of a target at
+    `target_velocity`, heading east at 8 m/s, turn rate <= 0.5 rad/s. Ranges, the line of sight's
+    bearing (unwrapped) and the families, per step."""
+    obs, tgt, heading = np.array([25.0, 0.0]), np.zeros(2), math.pi / 2
+    vt = np.array(target_velocity)
+    ranges, bearings, families = [], [], []
+    for _ in range(round(seconds / dt)):
+        rel = obs - tgt
+        d = strategy(GuidanceProblem((float(rel[0]), float(rel[1])), tuple(vt * dt), heading, 8.0, dt, 0.5))
+        heading = d.heading
+        obs = obs + 8.0 * dt * np.array([math.cos(heading), math.sin(heading)])
+        tgt = tgt + vt * dt
+        rel = obs - tgt
+        ranges.append(float(np.hypot(*rel)))
+        bearings.append(math.atan2(rel[1], rel[0]))
+        families.append(d.family)
+    return np.array(ranges), np.unwrap(bearings), families
+
+
+def test_resolved_inside_the_band_it_circles_in_the_targets_frame() -> None:
+    """(T2): a target driving at 2.2 m/s (under half the vehicle's 8 m/s). From 15 s on, the circle
+    flown in the target's frame holds the range at orbit_radius (30 m) within 0.5 m, and turns the
+    line of sight one way (the side taken on entry, held). `orbit`, which circles the estimate on
+    the ground, drifts 4 m either side of it on the same target: the target's velocity is what
+    holds it."""
+    r, b, fams = _fly(PlanStrategy(CFG), (2.0, 1.0))
+    assert set(fams[150:]) == {"orbit"}
+    assert np.all(np.abs(r[150:] - 30.0) < 0.5), (r[150:].min(), r[150:].max())
+    turned = np.diff(b[150:])
+    assert np.all(turned > 0) or np.all(turned < 0)
+    assert abs(b[-1] - b[150]) > math.pi  # more than half a turn in 25 s: ~V/R
+    r_ground, _, _ = _fly(make_orbit(30.0), (2.0, 1.0))
+    assert np.ptp(r_ground[150:]) > 4.0
+
+
+def test_the_circle_keeps_the_way_the_vehicle_is_turning() -> None:
+    """(T2)'s side is the tangent nearer the heading flown on entry: heading along the anticlockwise
+    tangent, it circles anticlockwise (no turn-around); along the clockwise one, clockwise."""
+    rel = (-30.0, 0.0)  # the observer 30 m south of the estimate: tangents are east (ccw) and west
+    for side in (1, -1):
+        prev = wrap_angle(orbit_course(rel, 30.0, side))
+        plan = PlanStrategy(CFG)
+        d = plan(GuidanceProblem(rel, (0.0, 0.0), prev, 8.0, 0.1, 0.5))
+        assert plan.orbit_side == side and d.family == "orbit" and not d.turn_limited
+        assert d.heading == pytest.approx(prev)
+
+
+def test_a_target_faster_than_half_the_vehicle_gets_the_law_not_the_circle() -> None:
+    """(T3) and the speed gate's hysteresis: at 0.6 V inside the band the decision is band's (the
+    paper's law); at 0.4 V it circles; once circling it keeps circling up to ORBIT_SPEED_RATIO_EXIT,
+    and a fresh strategy at that speed takes the law."""
+    rel = (-30.0, -10.0)
+
+    def decide(plan: PlanStrategy, ratio: float) -> HeadingDecision:
+        p = GuidanceProblem(rel, (0.0, ratio * 8.0 * 0.1), 0.0, 8.0, 0.1, 0.5)
+        return plan(p)
+
+    fast = GuidanceProblem(rel, (0.0, 0.6 * 8.0 * 0.1), 0.0, 8.0, 0.1, 0.5)
+    assert PlanStrategy(CFG)(fast) == BandStrategy(CFG)(fast)
+    between = 0.5 * (ORBIT_SPEED_RATIO + ORBIT_SPEED_RATIO_EXIT)
+    circling = PlanStrategy(CFG)
+    assert decide(circling, 0.4).family == "orbit"
+    assert decide(circling, between).family == "orbit"
+    assert decide(circling, ORBIT_SPEED_RATIO_EXIT + 0.01).family != "orbit"
+    assert decide(PlanStrategy(CFG), between).family != "orbit"
+    # and in a loop: against a target at 4 m/s (0.5 V) the law lets the range swing across the band
+    r, _, fams = _fly(PlanStrategy(CFG), (4.0, 0.0))
+    assert "orbit" not in fams and np.ptp(r[150:]) > 20.0
+
+
+def test_closed_loop_ring_start_plans_then_tracks_within_the_turn_limit() -> None:
     sc = load_scenario(config_file("scenarios", "ring-start.yaml"))
     rec = run_closed_loop(sc, "plan", run_seed(0, 0), record_problems=True)
     families = [d.family for _, d in rec.problems]
@@ -68,12 +151,13 @@ def test_closed_loop_ring_start_plans_then_bands_within_the_turn_limit() -> None
     assert rec.error_m[-1] < 3.0
 
 
-def test_hypotheses_within_metres_of_each_other_are_left_to_band() -> None:
+def test_hypotheses_within_metres_of_each_other_are_left_to_tracking() -> None:
     """No hypothesis dominates, but two lying 4 m apart (weighted spread 2 m, under
-    SPREAD_HANDOVER_M) are resolved by the range band keeps: it is band; 20 m apart it plans."""
+    SPREAD_HANDOVER_M) are resolved by the range tracking keeps: 30 m off, inside the band, it
+    circles; 20 m apart it plans."""
     near = Hypotheses(np.array([[-30.0, -2.0], [-30.0, 2.0]]), np.zeros((2, 2)), np.array([0.5, 0.5]))
     plan = PlanStrategy(CFG)
-    assert plan(_problem(near)) == BandStrategy(CFG)(_problem(near)) and plan.planned == 0
+    assert plan(_problem(near)).family == "orbit" and plan.planned == 0
     apart = Hypotheses(np.array([[-30.0, -10.0], [-30.0, 10.0]]), np.zeros((2, 2)), np.array([0.5, 0.5]))
     assert plan(_problem(apart)).family == "plan" and plan.planned == 1
 

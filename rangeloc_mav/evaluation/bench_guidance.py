@@ -111,9 +111,9 @@ def format_report(m: dict[str, float | str]) -> str:
 
 def measure_plan(runs: int = 2) -> dict[str, float]:
     """p50 / p99 us of one `plan` decision, each timed alone, on the problems that closed-loop runs
-    of paper.yaml (its prior bank's 9 hypotheses, then band) and ring-start.yaml (only the decisions
+    of paper.yaml (its prior bank's 9 hypotheses, then tracking) and ring-start.yaml (only the decisions
     while the ring bank's hypotheses are planned over, the expensive ones) posed; a fresh strategy replays
-    each run's problems in order (band keeps state)."""
+    each run's problems in order (tracking keeps state)."""
     from rangeloc_sim.scenario import load_scenario
 
     from rangeloc_mav.evaluation.closed_loop import guidance_config, run_closed_loop

@@ -195,6 +195,7 @@ class BandStrategy:
 
     def reset(self) -> None:
         self.mode: Mode | None = None
+        self._entered = False
         self.switches = 0
         self.side = 0  # LOS turn direction held while closing/opening: +1 clockwise, -1 anti
 
@@ -211,12 +212,21 @@ class BandStrategy:
         return "inside"
 
     def __call__(self, p: GuidanceProblem) -> HeadingDecision:
-        r = math.hypot(p.rel_pos[0], p.rel_pos[1])
+        return self.heading(p, self.enter_mode(math.hypot(p.rel_pos[0], p.rel_pos[1])))
+
+    def enter_mode(self, r: float) -> Mode:
+        """The mode for range `r` (hysteresis at the edges), held as this strategy's state."""
         mode = self._next_mode(r)
-        entered = mode != self.mode
-        if self.mode is not None and entered:
+        self._entered = mode != self.mode
+        if self.mode is not None and self._entered:
             self.switches += 1
         self.mode = mode
+        return mode
+
+    def heading(self, p: GuidanceProblem, mode: Mode) -> HeadingDecision:
+        """The heading of `mode`, the one enter_mode returned for this problem."""
+        entered = self._entered
+        r = math.hypot(p.rel_pos[0], p.rel_pos[1])
         if mode == "inside":
             return decide_heading(p.rel_pos, p.target_step, p.prev_heading, p.speed, p.dt, p.max_turn_rate)
         closing = mode == "close"

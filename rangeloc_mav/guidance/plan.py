@@ -1,4 +1,4 @@
-"""`plan`: while the start is still a ring of hypotheses, fly what separates them; then `band`.
+"""`plan`: while the start is still a ring of hypotheses, fly what separates them; then track.
 
 A one-step law flies at the best hypothesis; while the ring bank still holds several, that is a
 guess, and flying at a wrong guess both fails to resolve it and may fly through the target. This
@@ -25,8 +25,22 @@ ranges, its first-order stand-in):
 and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
 the mixture, or the hypotheses' weighted spread of positions,
     spread = sqrt(sum_i w_i |p_i - p_mean|^2),
-falls below SPREAD_HANDOVER_M (or there is no bank: a one-EKF prior start, a collapsed bank), it is `band`
-(docs/band.md).
+falls below SPREAD_HANDOVER_M (or there is no bank: a one-EKF prior start, a collapsed bank), it tracks:
+
+    (T1) outside [standoff_min, range_max] (with band's hysteresis): `band`'s close and open modes
+         (docs/band.md);
+    (T2) inside, while the estimate is slower than ORBIT_SPEED_RATIO x V: circle the estimate in the
+         target's frame at R = orbit_radius (kept inside the band). The relative course is `orbit`'s,
+         c = bearing(observer - target) + side (pi/2 + atan((r - R) / (R/2))), and the command the
+         ground velocity v_t + a u(c) of speed V:
+             a = -(v_t . u) + sqrt((v_t . u)^2 - |v_t|^2 + V^2)
+         side is the tangent nearer the heading flown on entering, held while inside (no turn-around);
+    (T3) inside, against a faster target: the paper's law (band's inside mode).
+Why (T2): the law inside the band is greedy. It turns the line of sight fastest now and lets the
+range grow (Corollary 1) until band closes again, flying nearly along the line of sight, which
+turns it little; the circle turns it at a steady V/R. On the shipped scenarios (100 runs) `plan`'s
+worst RMSE ratio to the best of analytic, band and orbit went from 1.23 to 1.05 on stationary and
+from 1.14 to 1.00 on slow-observer, the campaign unchanged (docs/guidance.md "The tracking circle").
 Pure, vectorised numpy: N hypotheses x TURN_RATES x samples, ~50 us for 24 hypotheses, 0.2-0.4 ms
 for the 40-120 of a ring start. That is beside the hot path: after a command has left, the Localiser
 asks `plan_ahead` for the next step's turn rate (the mixture and the observer predicted one interval on)
@@ -42,7 +56,7 @@ import numpy as np
 from rangeloc_mav.config import GuidanceConfig
 from rangeloc_mav.guidance.band import BandStrategy
 from rangeloc_mav.guidance.law import HeadingDecision, information_gain, wrap_angle
-from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses
+from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses, orbit_course, turn_limited
 
 # 9 constant turn rates and 3 s ahead: the issue's measured hint (longer horizons did not add)
 TURN_RATES = 9
@@ -65,19 +79,30 @@ SPREAD_HANDOVER_M = 7.0
 CLOSING_WEIGHT = 4.0
 # hypotheses below this weight do not constrain the clearance (the bank prunes at 1e-4)
 CLEARANCE_WEIGHT = 1e-3
+# (T2) circles targets slower than this share of the vehicle's speed, and stops above the exit share
+# (hysteresis on a noisy speed estimate). Along the circle the speed relative to the target runs
+# from V - |v_t| to V + |v_t|, and the slow side takes most of the time: against a target at 5/8 of V
+# (slow-observer-fleeing) the circle's RMSE at 30 s was 2.8x band's; at 1/4-3/8 of V it was as good
+# as or better than band's (docs/guidance.md "The tracking circle")
+ORBIT_SPEED_RATIO = 0.5
+ORBIT_SPEED_RATIO_EXIT = 0.55
 
 
 class PlanStrategy:
-    """The `plan` strategy: a stateful HeadingStrategy (its band fallback keeps hysteresis)."""
+    """The `plan` strategy: a stateful HeadingStrategy (band's modes, the circle's direction)."""
 
     def __init__(self, config: GuidanceConfig, clearance_m: float = 5.0) -> None:
         self.band = BandStrategy(config)
         self.clearance_m = clearance_m
-        self.planned = 0  # decisions taken by the planner (not band), for tests and logs
+        inner, outer = config.standoff_min + config.band_hysteresis, config.range_max - config.band_hysteresis
+        self.orbit_radius = min(max(config.orbit_radius, inner), outer)  # (T2)'s R, inside the band
+        self.reset()
 
     def reset(self) -> None:
         self.band.reset()
-        self.planned = 0
+        self.planned = 0  # decisions taken by the planner (not band), for tests and logs
+        self.orbit_side = 0  # (T2)'s direction, +1 clockwise, -1 anticlockwise, 0 not circling
+        self._slow_target = False  # (T2)'s speed gate, with hysteresis
 
     def _planning(self, hyp: Hypotheses | None) -> bool:
         """Still a mixture to resolve: no hypothesis dominates and they lie apart."""
@@ -89,7 +114,8 @@ class PlanStrategy:
 
     def __call__(self, p: GuidanceProblem) -> HeadingDecision:
         if not self._planning(p.hypotheses):
-            return self.band(p)
+            return self._track(p)
+        self.orbit_side = 0
         self.planned += 1
         # the turn rate chosen ahead (plan_ahead, after the last command left), else chosen now
         rate = p.planned_turn_rate if p.planned_turn_rate is not None else self._best_turn_rate(p)
@@ -97,6 +123,29 @@ class PlanStrategy:
         j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
         limited = abs(rate) >= p.max_turn_rate - 1e-12 and p.max_turn_rate > 0
         return HeadingDecision(heading, j, "plan", limited)
+
+    def _track(self, p: GuidanceProblem) -> HeadingDecision:
+        """(T1)-(T3): the mixture is resolved."""
+        mode = self.band.enter_mode(math.hypot(p.rel_pos[0], p.rel_pos[1]))
+        vn, ve = p.target_step[0] / p.dt, p.target_step[1] / p.dt
+        ratio = math.hypot(vn, ve) / p.speed if p.speed > 0 else math.inf
+        self._slow_target = ratio < (ORBIT_SPEED_RATIO_EXIT if self._slow_target else ORBIT_SPEED_RATIO)
+        if mode != "inside" or not self._slow_target:
+            self.orbit_side = 0
+            return self.band.heading(p, mode)  # (T1), (T3)
+        if self.orbit_side == 0:  # (T2) entered: the tangent nearer the heading flown
+            cw = abs(wrap_angle(orbit_course(p.rel_pos, self.orbit_radius, 1) - p.prev_heading))
+            ccw = abs(wrap_angle(orbit_course(p.rel_pos, self.orbit_radius, -1) - p.prev_heading))
+            self.orbit_side = 1 if cw <= ccw else -1
+        c = orbit_course(p.rel_pos, self.orbit_radius, self.orbit_side)
+        un, ue = math.cos(c), math.sin(c)
+        along = vn * un + ve * ue
+        # the gate keeps |v_t| < V / sqrt(2), where a > 0 always: a real circle at speed V
+        a = -along + math.sqrt(max(along * along - (vn * vn + ve * ve) + p.speed * p.speed, 0.0))
+        desired = math.atan2(ve + a * ue, vn + a * un)
+        heading = turn_limited(desired, p.prev_heading, p.max_turn_rate, p.dt)
+        j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
+        return HeadingDecision(heading, j, "orbit", abs(wrap_angle(desired - heading)) > 1e-12)
 
     def plan_ahead(self, p: GuidanceProblem) -> float | None:
         """The turn rate for the step `p` describes (predicted from the step before), chosen beside

@@ -75,18 +75,23 @@ def straight(p: GuidanceProblem) -> HeadingDecision:
     return _decision(p, wrap_angle(p.prev_heading), "previous", p.prev_heading)
 
 
+def orbit_course(rel_pos: tuple[float, float], radius: float, side: int = 1) -> float:
+    """The course (rad) that circles the point `rel_pos` is taken from at `radius`, clockwise for
+    side +1 (anticlockwise -1): the tangent, leaning in when outside the circle and out inside."""
+    x, y = rel_pos
+    r = math.hypot(x, y)
+    if r == 0.0:
+        raise ValueError("rel_pos is zero: the range to the target must be > 0")
+    bearing = math.atan2(y, x)  # target -> observer
+    correction = math.atan((r - radius) / max(radius * 0.5, 1e-6))
+    return bearing + side * (math.pi / 2 + correction)
+
+
 def make_orbit(radius: float) -> HeadingStrategy:
-    """Circle the estimate clockwise at `radius`: tangent heading plus a radial correction."""
+    """Circle the estimate clockwise at `radius` (on the ground: the target's motion is ignored)."""
 
     def orbit(p: GuidanceProblem) -> HeadingDecision:
-        x, y = p.rel_pos
-        r = math.hypot(x, y)
-        if r == 0.0:
-            raise ValueError("rel_pos is zero: the range to the target must be > 0")
-        bearing = math.atan2(y, x)  # target -> observer
-        # Clockwise tangent is bearing + pi/2; lean inward when outside the circle, outward inside.
-        correction = math.atan((r - radius) / max(radius * 0.5, 1e-6))
-        desired = bearing + math.pi / 2 + correction
+        desired = orbit_course(p.rel_pos, radius)
         heading = turn_limited(desired, p.prev_heading, p.max_turn_rate, p.dt)
         return _decision(p, heading, "orbit", desired)
 
