@@ -84,7 +84,9 @@ def orbit_course(rel_pos: tuple[float, float], radius: float, side: int = 1) -> 
         raise ValueError("rel_pos is zero: the range to the target must be > 0")
     bearing = math.atan2(y, x)  # target -> observer
     correction = math.atan((r - radius) / max(radius * 0.5, 1e-6))
-    return bearing + side * (math.pi / 2 + correction)
+    if side > 0:  # in this order, `orbit`'s arithmetic of before, to the last bit
+        return bearing + math.pi / 2 + correction
+    return bearing - math.pi / 2 - correction
 
 
 def make_orbit(radius: float) -> HeadingStrategy:
