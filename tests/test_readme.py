@@ -1,5 +1,5 @@
 """The README's promises that a test can check: two Quickstart commands, a runnable example,
-a configuration reference that matches the code."""
+a configuration section that names real keys and links the generated reference."""
 
 import contextlib
 import io
@@ -39,6 +39,11 @@ def test_optimal_heading_example_runs_and_prints_what_it_says() -> None:
     assert out.getvalue().strip() == "fly yaw -0.1000 rad"
 
 
-def test_configuration_reference_in_readme_is_current() -> None:
-    assert config_docs.readme_block() in README, (
-        "README's configuration reference is stale: python -m rangeloc_mav.service.config_docs --write")
+def test_readme_configuration_names_real_keys_and_links_the_reference() -> None:
+    """The README's short configuration table names keys that exist (docs/configuration.md, which
+    test_app_config keeps current, has them all) and links the full reference."""
+    text = _section("Configuration")
+    assert "docs/configuration.md" in text
+    keys = {k for k, _, _, _ in config_docs.rows()}
+    named = set(re.findall(r"`([a-z_]+(?:\.[a-z_]+)+)`", text))
+    assert len(named) >= 10 and named <= keys, named - keys

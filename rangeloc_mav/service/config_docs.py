@@ -1,6 +1,6 @@
 """The configuration reference, generated from the config dataclasses (type, default, unit, meaning).
 
-    python -m rangeloc_mav.service.config_docs --write    # docs/configuration.md and the README's block
+    python -m rangeloc_mav.service.config_docs --write    # docs/configuration.md
 
 The meaning and unit come from each field's trailing comment in rangeloc_mav/config.py, so the
 reference cannot drift from the code (a test compares the file with this output).
@@ -93,21 +93,6 @@ def render(heading: str = "#") -> str:
     return "\n".join(lines).replace("\n\n\n", "\n\n") + "\n"
 
 
-README_BEGIN = "<!-- configuration reference: generated, do not edit (config_docs --write) -->"
-README_END = "<!-- end of configuration reference -->"
-
-
-def readme_block() -> str:
-    """What stands between the README's markers: the reference one heading level down."""
-    return f"{README_BEGIN}\n{render('##')}{README_END}"
-
-
-def update_readme(text: str) -> str:
-    """README text with its reference block replaced by the current one."""
-    start, end = text.index(README_BEGIN), text.index(README_END) + len(README_END)
-    return text[:start] + readme_block() + text[end:]
-
-
 def main(argv: list[str] | None = None) -> int:
     import sys
     from pathlib import Path
@@ -118,8 +103,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     root = Path(__file__).resolve().parents[2]
     (root / "docs" / "configuration.md").write_text(render())
-    readme = root / "README.md"
-    readme.write_text(update_readme(readme.read_text()))
     return 0
 
 
