@@ -460,31 +460,26 @@ def test_nees_consistency_moving() -> None:
     """Issue 3's moving-target NEES on the paper's Section 5 scenario in closed loop: the law flying
     on the tracker's estimate (evaluation/nees.py law_run). Seeds, prior (drawn from itself), q and
     judged window (after 5 s) are the circle run's below; only the observer's path differs. The
-    estimator is the target model set, as the service runs it. Measured 92.4% of steps inside, mean
-    NEES 3.85 after 5 s; other 100-seed sets 79-92%, means 3.78-3.91, the misses underconfident
-    (the single tracker: 96%, 3.93; 86-97%, 3.86-4.02; benchmarks/nees_study.py; docs/estimator.md)."""
+    estimator is the target model set, as the service runs it. Measured 94.4% of steps inside, mean
+    NEES 3.96 after 5 s; the 100-seed sets from 2000, 3000, 4000 and 5000: 83-94%, means 3.88-4.06
+    (92.4% and 3.85 here, 79-92% over other sets, while the learned noise stayed at its cautious
+    reading, estimation/noise.py (N6); benchmarks/nees_study.py; docs/estimator.md)."""
     nees = np.array([law_run(1000 + i, 300)[0].nees for i in range(100)])
     inside = _fraction_inside(nees, 50)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
-@pytest.mark.parametrize("told", [
-    0.5,
-    pytest.param(2.0, marks=pytest.mark.xfail(strict=True, reason=(
-        "issue 16, not met by design: told 2 m (truth 1 m) 57% of steps inside, mean 3.51 "
-        "(underconfident: a reading below the prior is taken at its upper 2-sigma bound, "
-        "estimation/noise.py (N4'), because a real radio's correlated errors read low; without it "
-        "with one prior weight of 5 and no bound 95%, 3.83, but a truthful paper.yaml run goes to a "
-        "wrong mode, and with the bound over the first 5 s only the PX4 offboard recording's replay "
-        "locks onto a cluster 130 m off, tests/test_tlog_tools.py). Told the truth: 92%, 3.85"))),
-])
+@pytest.mark.parametrize("told", [0.5, 2.0])
 def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise
     (estimation/noise.py) and should stay consistent. Told 0.5 m: 95% of steps inside, mean 4.01
     with the target model set (the single tracker: 95%, 4.07; 73% and 4.51 before the ring bank's
     velocity split: run 98 is restarted by the consistency monitor at 12 s, and its ring bank then
-    reached NEES 550). Told 2 m: see the xfail."""
+    reached NEES 550). Told 2 m: 91% of steps inside, mean 3.81 (57% and 3.51 while the learned
+    noise stayed at its cautious reading after convergence, estimation/noise.py (N6)); over the
+    seed sets from 2000, 3000, 4000 and 5000 74-90%, means 3.74-3.91, where the truthful filter
+    gets 83-94%: a little below it, as a filter that starts told too much noise must be."""
     def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
         return TrackerFilter(x0, q, sigma_r=told)
 
@@ -511,10 +506,11 @@ def test_nees_circle_geometry_mean_close_to_dof(circle_moving_nees: np.ndarray) 
     "40 m and 0.25 rad/s the tangential sigma stays ~2 m, 5% of the range, and the EKF is overconfident: "
     "88% of steps inside, mean NEES 4.15 after 5 s with the noise fixed at the truth, where a linear KF "
     "linearised at the true position on the same draws gets 93% and 4.00 (4-7% over five seed sets). "
-    "With the learned range noise (2.4% conservative on average) it is 90.0%, mean 4.08, and with the "
-    "target model set's widened covariance 90.4%, mean 4.02 (90-98% over five sets): on the edge, "
-    "so not strict, and not counted as met. Second-order terms, sigma points, an iterated update and a "
-    "5-component Gaussian sum were tried (docs/estimator.md)"))
+    "With the learned range noise taken at face value once converged (estimation/noise.py (N6)) and "
+    "the target model set's widened covariance 84.0%, mean 4.14 (86-96% over three more sets; 90.4%, "
+    "4.02 while the learned noise stayed at its cautious reading, 2.4% conservative): not counted "
+    "as met. Second-order terms, sigma points, an iterated update and a 5-component Gaussian sum "
+    "were tried (docs/estimator.md)"))
 def test_nees_circle_geometry_moving(circle_moving_nees: np.ndarray) -> None:
     inside = _fraction_inside(circle_moving_nees, 50)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"

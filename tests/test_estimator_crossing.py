@@ -98,7 +98,7 @@ def test_consistency_monitor_restarts_a_filter_that_fits_its_ranges_badly() -> N
         f = tr.filter
         c = _circle(t)
         x, p = f.predicted(t)
-        sigma = cfg.sigma_r * tr.noise.scale  # the noise the tracker has learned from these ranges
+        sigma = cfg.sigma_r * tr.noise_scale  # the noise the tracker has learned and uses
         s = float(np.array([*(x[:2] - c) / math.hypot(*(x[:2] - c))]) @ p[:2, :2]
                   @ ((x[:2] - c) / math.hypot(*(x[:2] - c)))) + sigma**2
         z = math.hypot(*(x[:2] - c)) + 3.0 * math.sqrt(s)

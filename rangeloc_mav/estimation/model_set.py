@@ -132,6 +132,11 @@ class TargetModelSet:
         return self.leader.noise  # learned from the ranges alone: the same in both models
 
     @property
+    def noise_scale(self) -> float:
+        """The learned noise scale the leader's filters use now (TargetTracker.noise_scale)."""
+        return self.leader.noise_scale
+
+    @property
     def mode(self) -> str:
         return self.leader.mode
 

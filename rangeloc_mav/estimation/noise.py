@@ -29,6 +29,12 @@ noise (the curvature term r'' dt^2 is 0.02 m at 8 m/s 30 m out, 10 Hz), and what
          learned noise that happens to read low does not restart a good track (on a low reading
          (N4') has already raised sigma; the monitor is lenient twice there, on purpose: a filter
          told too much noise is never the one to restart)
+    (N6) sigma_settled^2 = (N4) with n0 = PRIOR_WEIGHT_UP either way and without (N4')
+         what the filters use once the single EKF has converged (TargetTracker). (N4')'s caution
+         is for the start, where over-trusting ranges that read quiet picks a wrong hypothesis or
+         linearisation and keeps it (the PX4 offboard recording's ring bank, paper.yaml band run
+         839); after it, a track told too much noise would only stay underconfident (NEES 3.5
+         against 4, told 2x the truth). The monitor still judges NIS against (N5) of sigma
 
 This is a difference-based variance estimator (Rice 1984; Gasser, Sroka & Jennen-Steinmetz 1986),
 the model-free counterpart of the variational-Bayes adaptive filter's residual update (Sarkka &
@@ -64,8 +70,8 @@ PRIOR_WEIGHT_UP = 5.0
 # offboard recording, tests/test_tlog_tools.py: 0.88 of the configured 1 m; taken at face value its
 # ring bank locked onto a cluster 130 m off), and with one weight of 5 and no bound a truthful filter
 # whose noise read 0.89 in its first 5 s went to a wrong mode and restarted (paper.yaml band, seed
-# 100, run 839). The price: a filter told 2x the noise stays underconfident, NEES 3.46 against 4
-# (tests/test_estimator.py, a strict xfail)
+# 100, run 839). Both are starts: a converged track takes (N6) instead (told 2x the noise, the closed
+# loop's NEES: 57% of steps inside with this reading, 91% with (N6); tests/test_estimator.py)
 PRIOR_WEIGHT_DOWN = 10.0
 # The message's covariance is a hint (it cannot even express more than 16 cm, docs/mavlink.md): 1 triplet
 MESSAGE_PRIOR_WEIGHT = 1.0
@@ -84,6 +90,11 @@ CAP = 10.0
 _WINSOR_MEAN_SQUARE = 0.9776  # E[min(X^2, 2.5^2)], X standard normal
 
 
+def _blended_scale(n0: float, n: int, sd2: float, lo: float, hi: float) -> float:
+    """(N4) as a scale on the prior sigma, within [lo, hi]."""
+    return min(max(math.sqrt((n0 + n * sd2) / (n0 + n)), lo), hi)
+
+
 def _upper_bound_factor(n: int) -> float:
     """(N5)'s 1 + 2 sqrt(3 / n): a variance from n triplets at its upper 2-sigma bound, over itself."""
     return 1.0 + 2.0 * math.sqrt(3.0 / n)
@@ -96,13 +107,14 @@ class RangeNoiseEstimator:
     median copes), in time order; the filters use `nominal_sigma * scale`.
     """
 
-    __slots__ = ("_added", "_message_sigma", "_ratios", "_recent", "_scale")
+    __slots__ = ("_added", "_message_sigma", "_ratios", "_recent", "_scale", "_settled_scale")
 
     def __init__(self) -> None:
         self._recent: deque[tuple[float, float, float]] = deque(maxlen=3)  # (t, z, nominal sigma)
         self._ratios: deque[float] = deque(maxlen=WINDOW)  # |e_k| / (sqrt(1 + a^2 + b^2) nominal)
         self._message_sigma = False
         self._scale = 1.0
+        self._settled_scale = 1.0
         self._added = 0
 
     def reset(self) -> None:
@@ -110,6 +122,7 @@ class RangeNoiseEstimator:
         self._recent.clear()
         self._ratios.clear()
         self._scale = 1.0
+        self._settled_scale = 1.0
         self._added = 0
 
     @property
@@ -143,20 +156,24 @@ class RangeNoiseEstimator:
             if n < MIN_MEDIAN:  # a median of a few is the outlier itself: cap it at CAP nominal sigmas
                 c = min(c, CAP)
             sd2 = sum(min(v, c) ** 2 for v in u) / (n * _WINSOR_MEAN_SQUARE)
-            if self._message_sigma:
-                n0 = MESSAGE_PRIOR_WEIGHT
-            elif sd2 > 1.0:
-                n0 = PRIOR_WEIGHT_UP
-            else:
-                n0 = PRIOR_WEIGHT_DOWN
-                sd2 = min(1.0, sd2 * _upper_bound_factor(n))  # (N4'): its upper bound (N5)
             lo, hi = MESSAGE_SCALE_BOUNDS if self._message_sigma else SCALE_BOUNDS
-            self._scale = min(max(math.sqrt((n0 + n * sd2) / (n0 + n)), lo), hi)  # (N4), bounded
+            if self._message_sigma or sd2 > 1.0:
+                n0 = MESSAGE_PRIOR_WEIGHT if self._message_sigma else PRIOR_WEIGHT_UP
+                self._scale = self._settled_scale = _blended_scale(n0, n, sd2, lo, hi)  # (N4)
+            else:  # quieter than told
+                bounded = min(1.0, sd2 * _upper_bound_factor(n))  # (N4'): its upper bound (N5)
+                self._scale = _blended_scale(PRIOR_WEIGHT_DOWN, n, bounded, lo, hi)  # (N4)
+                self._settled_scale = _blended_scale(PRIOR_WEIGHT_UP, n, sd2, lo, hi)  # (N6)
 
     @property
     def scale(self) -> float:
         """sigma / sigma_0 by (N3)-(N4'), bounded."""
         return self._scale
+
+    @property
+    def settled_scale(self) -> float:
+        """(N6): the scale at face value, for a track that has converged (TargetTracker)."""
+        return self._settled_scale
 
     @property
     def upper_scale_sq(self) -> float:

@@ -198,9 +198,17 @@ class TargetTracker:
             covariance=p,
             healthy=healthy,
             converged=converged,
-            range_sigma_m=self.config.sigma_r * self.noise.scale,
+            range_sigma_m=self.config.sigma_r * self.noise_scale,
             target_q=self.config.q,
         )
+
+    @property
+    def noise_scale(self) -> float:
+        """The learned noise scale the filters use now: cautious (noise.py (N4')) while a bank
+        chooses among hypotheses or the single EKF has not yet converged, at face value (N6) after."""
+        if self._bank is None and self._converged_since < math.inf:
+            return self.noise.settled_scale
+        return self.noise.scale
 
     def mean_nis(self) -> float | None:
         """Mean NIS of the single EKF's last accepted ranges (at most `consistency_window`; None
@@ -251,7 +259,7 @@ class TargetTracker:
             obs = (obs[0], obs[1], 0.0)
         nominal = cfg.sigma_r if m.sigma_m is None else m.sigma_m
         self.noise.add(m.time_s, m.range_m, nominal, from_message=m.sigma_m is not None)
-        sigma = range_sigma(nominal * self.noise.scale, m.range_m, obs[2], cfg.target_altitude_sigma)
+        sigma = range_sigma(nominal * self.noise_scale, m.range_m, obs[2], cfg.target_altitude_sigma)
 
         t = self.time_s
         if t is None:
@@ -322,7 +330,7 @@ class TargetTracker:
                 self._nis.clear()
                 self._nis_t.clear()
         elif cfg.consistency_window > 0:
-            self._nis.append((nis, self.noise.scale**2))
+            self._nis.append((nis, self.noise_scale**2))
             self._nis_t.append(m.time_s)
             if len(self._nis) == cfg.consistency_window:
                 mean = self._window_mean()
