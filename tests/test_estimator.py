@@ -507,8 +507,8 @@ def test_nees_circle_geometry_mean_close_to_dof(circle_moving_nees: np.ndarray) 
     "88% of steps inside, mean NEES 4.15 after 5 s with the noise fixed at the truth, where a linear KF "
     "linearised at the true position on the same draws gets 93% and 4.00 (4-7% over five seed sets). "
     "With the learned range noise taken at face value once converged (estimation/noise.py (N6)) and "
-    "the target model set's widened covariance 84.0%, mean 4.14 (86-96% over three more sets; 90.4%, "
-    "4.02 while the learned noise stayed at its cautious reading, 2.4% conservative): not counted "
+    "the target model set's widened covariance 84.0%, mean 4.14 (84-94%, 4.11-4.28 over five sets; "
+    "90.4%, 4.02 while the learned noise stayed at its cautious reading, 2.4% conservative): not counted "
     "as met. Second-order terms, sigma points, an iterated update and a 5-component Gaussian sum "
     "were tried (docs/estimator.md)"))
 def test_nees_circle_geometry_moving(circle_moving_nees: np.ndarray) -> None:
