@@ -137,6 +137,11 @@ class TargetModelSet:
         return self.leader.noise_scale
 
     @property
+    def range_sigma_m(self) -> float:
+        """The last range's sigma as the leader's filters take it (TargetTracker.range_sigma_m)."""
+        return self.leader.range_sigma_m
+
+    @property
     def mode(self) -> str:
         return self.leader.mode
 

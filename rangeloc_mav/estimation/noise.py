@@ -25,16 +25,22 @@ noise (the curvature term r'' dt^2 is 0.02 m at 8 m/s 30 m out, 10 Hz), and what
          than there is
     (N5) sigma_hi^2 = sigma^2 (1 + 2 sqrt(3 / n))
          the estimate's upper 2-sigma bound (relative sd sqrt(2 / n_eff), n_eff ~ n / 1.5): the
-         filters use sigma; the consistency monitor judges a filter's NIS against sigma_hi, so a
-         learned noise that happens to read low does not restart a good track (on a low reading
+         filters use sigma (sigma_settled after the start, (N6)); the consistency monitor judges a
+         filter's NIS against sigma_hi, so a learned noise that happens to read low does not
+         restart a good track (on a low reading
          (N4') has already raised sigma; the monitor is lenient twice there, on purpose: a filter
          told too much noise is never the one to restart)
-    (N6) sigma_settled^2 = (N4) with n0 = PRIOR_WEIGHT_UP either way and without (N4')
-         what the filters use once the single EKF has converged (TargetTracker). (N4')'s caution
-         is for the start, where over-trusting ranges that read quiet picks a wrong hypothesis or
-         linearisation and keeps it (the PX4 offboard recording's ring bank, paper.yaml band run
-         839); after it, a track told too much noise would only stay underconfident (NEES 3.5
-         against 4, told 2x the truth). The monitor still judges NIS against (N5) of sigma
+    (N6) sigma_settled^2 = (N4) with n0 = PRIOR_WEIGHT_UP either way and without (N4') (a message's
+         covariance: (N4) itself)
+         what the filters use once the start is over (TargetTracker.noise_scale: a single EKF,
+         converged, its batch start done). (N4')'s caution is for the start, where over-trusting
+         ranges that read quiet picks a wrong hypothesis or linearisation and keeps it (the PX4
+         offboard recording's ring bank, paper.yaml band run 839); after it, a track told too much
+         noise would only stay underconfident (NEES 3.5 against 4, told 2x the truth). The monitor
+         still judges NIS against (N5) of the cautious sigma, not of sigma_settled: a settled
+         filter told too much noise is judged ~1.25x more leniently than its own noise says. Each
+         target model (model_set.py) settles on its own; while one has and the other has not,
+         their likelihoods differ by their noise too, in the settled one's favour
 
 This is a difference-based variance estimator (Rice 1984; Gasser, Sroka & Jennen-Steinmetz 1986),
 the model-free counterpart of the variational-Bayes adaptive filter's residual update (Sarkka &
@@ -104,7 +110,8 @@ class RangeNoiseEstimator:
     """The learned scale on the nominal range sigma ((N4) over sigma_0; 1 before any triplet).
 
     `add(t, z, nominal_sigma)` takes every range that is a measurement (outliers included: the
-    median copes), in time order; the filters use `nominal_sigma * scale`.
+    median copes), in time order; the filters use `nominal_sigma` times `scale` during a start,
+    `settled_scale` after it (TargetTracker.noise_scale).
     """
 
     __slots__ = ("_added", "_message_sigma", "_ratios", "_recent", "_scale", "_settled_scale")

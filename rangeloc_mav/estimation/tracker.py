@@ -107,6 +107,10 @@ class TargetTracker:
         self._widened_at = -math.inf  # when the consistency monitor last widened (see _widen)
         self._single_since = math.inf  # when the current single EKF started (prior start or collapse)
         self._converged_since = math.inf  # when the single EKF's estimate first was converged
+        # the start is over: a single EKF, converged, the batch start done, not widened or inflated
+        # since (noise_scale: the learned noise at face value, noise.py (N6))
+        self._settled = False
+        self._nominal_sigma = self.config.sigma_r  # the last range's nominal sigma (range_sigma_m)
         self._run_started = math.inf  # time of the first rejection of the current run
         self._consecutive_rejections = 0
         self._nis: deque[tuple[float, float]] = deque(maxlen=max(1, self.config.consistency_window))
@@ -198,17 +202,27 @@ class TargetTracker:
             covariance=p,
             healthy=healthy,
             converged=converged,
-            range_sigma_m=self.config.sigma_r * self.noise_scale,
+            range_sigma_m=self.range_sigma_m,
             target_q=self.config.q,
         )
 
     @property
     def noise_scale(self) -> float:
-        """The learned noise scale the filters use now: cautious (noise.py (N4')) while a bank
-        chooses among hypotheses or the single EKF has not yet converged, at face value (N6) after."""
-        if self._bank is None and self._converged_since < math.inf:
-            return self.noise.settled_scale
-        return self.noise.scale
+        """The learned noise scale the filters use now: cautious (noise.py (N4')) during a start (a
+        bank choosing among hypotheses, an EKF not yet converged or still in its batch start, and
+        after a widening or an inflation until it converges again), at face value (N6) after it."""
+        return self.noise.settled_scale if self._settled else self.noise.scale
+
+    @property
+    def range_sigma_m(self) -> float:
+        """The last range's sigma as the filters take it: its nominal sigma (sigma_r, or the
+        message's) times noise_scale (without the target altitude's share, (R3))."""
+        return self._nominal_sigma * self.noise_scale
+
+    def _range_sigma(self, m: RangeMeasurement, obs: Geometry) -> float:
+        """Range m's 1-sigma for the filters: the learned scale on its nominal sigma, (R3) folded in."""
+        return range_sigma(self._nominal_sigma * self.noise_scale, m.range_m, obs[2],
+                           self.config.target_altitude_sigma)
 
     def mean_nis(self) -> float | None:
         """Mean NIS of the single EKF's last accepted ranges (at most `consistency_window`; None
@@ -257,9 +271,9 @@ class TargetTracker:
         obs = geometry(observer_position, -cfg.target_altitude)
         if cfg.range_geometry == "horizontal":  # ranges in the target's plane (the paper, a simulation)
             obs = (obs[0], obs[1], 0.0)
-        nominal = cfg.sigma_r if m.sigma_m is None else m.sigma_m
-        self.noise.add(m.time_s, m.range_m, nominal, from_message=m.sigma_m is not None)
-        sigma = range_sigma(nominal * self.noise_scale, m.range_m, obs[2], cfg.target_altitude_sigma)
+        self._nominal_sigma = cfg.sigma_r if m.sigma_m is None else m.sigma_m
+        self.noise.add(m.time_s, m.range_m, self._nominal_sigma, from_message=m.sigma_m is not None)
+        sigma = self._range_sigma(m, obs)
 
         t = self.time_s
         if t is None:
@@ -343,8 +357,10 @@ class TargetTracker:
                     return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
         self.accepted += 1
         est = self._estimate(None)
-        if est is not None and est.converged and self._bank is None and self._converged_since == math.inf:
-            self._converged_since = m.time_s
+        if est is not None and est.converged and self._bank is None:
+            if self._converged_since == math.inf:
+                self._converged_since = m.time_s
+            self._settled = self._batch is None
         return TrackerUpdate(True, None, est, False, self._loglik)
 
     def _can_inflate(self, time_s: float) -> bool:
@@ -382,7 +398,8 @@ class TargetTracker:
             P <- P + diag((sv T)^2, (sv T)^2, sv^2, sv^2)
         (the range has already updated the filter). Counts as a re-initialisation, reason
         "inconsistent: ... (covariance widened)". `converged_since` is kept: the track stays an
-        established one, so an outlier burst right after the manoeuvre still inflates with the shadow."""
+        established one, so an outlier burst right after the manoeuvre still inflates with the shadow.
+        The learned noise is cautious again until the widened filter converges (noise_scale)."""
         ekf = self._ekf
         assert ekf is not None
         self.reinitialisations += 1
@@ -393,6 +410,7 @@ class TargetTracker:
         dp = sv * span
         ekf.kf.P = ekf.P + np.diag([dp * dp, dp * dp, sv * sv, sv * sv])
         self._widened_at = m.time_s
+        self._settled = False
         self._nis.clear()
         self._nis_t.clear()
         self._batch = None
@@ -418,6 +436,8 @@ class TargetTracker:
         self._inflated_at = m.time_s
         self._consecutive_rejections = 0
         self._converged_since = math.inf
+        self._settled = False
+        sigma = self._range_sigma(m, obs)  # the cautious noise from this range on
         self._nis.clear()
         self._nis_t.clear()
         self._batch = None
@@ -470,8 +490,8 @@ class TargetTracker:
         if m.time_s - batch.t0 > self.config.batch_window:
             self._batch = None
             return
-        batch.add(m.time_s, m.range_m, sigma, obs, self.noise.scale)
-        sol = batch.solve(self.config.q, m.time_s, self.noise.scale)
+        batch.add(m.time_s, m.range_m, sigma, obs, self.noise_scale)
+        sol = batch.solve(self.config.q, m.time_s, self.noise_scale)
         if sol is None:  # degenerate geometry: keep the EKF's own update
             self._batch = None
             return
@@ -489,7 +509,7 @@ class TargetTracker:
 
     def _keep_ring_range(self, t: float, z: float, sigma: float, obs: Geometry) -> None:
         rr = self._ring_ranges
-        rr.append((t, z, sigma, obs, self.noise.scale))
+        rr.append((t, z, sigma, obs, self.noise_scale))
         while t - rr[0][0] > self.COLLAPSE_BATCH_S:
             rr.popleft()
 
@@ -526,7 +546,7 @@ class TargetTracker:
         for t, z, sigma, obs, scale in rr:
             batch.add(t, z, sigma, obs, scale)
         rr.clear()
-        sol = batch.solve(self.config.q, time_s, self.noise.scale)
+        sol = batch.solve(self.config.q, time_s, self.noise_scale)
         if sol is not None:
             ekf.kf.x, ekf.kf.P = sol
             if prior_started is not None and time_s - prior_started < self.config.batch_window:
@@ -559,6 +579,8 @@ class TargetTracker:
         self._shadow = None
         self._single_since = m.time_s
         self._converged_since = math.inf
+        self._settled = False
+        sigma = self._range_sigma(m, obs)  # a start takes the cautious noise (noise_scale)
         if mode == "prior" and cfg.init.position is not None:
             self._bank = None
             self._ekf = prior_filter(cfg.init, m.time_s, cfg.q, cfg.second_order, cfg.iterations)

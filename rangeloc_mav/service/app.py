@@ -324,7 +324,7 @@ class Service:
                           # the range noise the estimator has learned (estimation/noise.py): a
                           # scale on each range's nominal sigma (sigma_r or the message's)
                           "range_noise_scale": tracker.noise_scale,
-                          "range_sigma_m": self.config.estimator.sigma_r * tracker.noise_scale,
+                          "range_sigma_m": tracker.range_sigma_m,
                           # the target model the estimate is made with (estimation/model_set.py)
                           "target_q": tracker.q,
                           "target_model_switches": self._switches_before + tracker.switches},
