@@ -503,9 +503,9 @@ def test_nees_consistency_moving() -> None:
     """Issue 3's moving-target NEES on the paper's Section 5 scenario in closed loop: the law flying
     on the tracker's estimate (evaluation/nees.py law_run). Seeds, prior (drawn from itself), q and
     judged window (after 5 s) are the circle run's below; only the observer's path differs. The
-    estimator is the target model set, as the service runs it. Measured 94.4% of steps inside, mean
+    estimator is the target model set, as the service runs it. Measured 93.6% of steps inside, mean
     NEES 3.96 after 5 s; the 100-seed sets from 2000, 3000, 4000 and 5000: 83-94%, means 3.88-4.06
-    (92.4% and 3.85 here, 79-92% over other sets, while the learned noise stayed at its cautious
+    on 7d54809 (92.4% and 3.85 here, 79-92% over other sets, while the learned noise stayed at its cautious
     reading, estimation/noise.py (N6); benchmarks/nees_study.py; docs/estimator.md)."""
     nees = np.array([law_run(1000 + i, 300)[0].nees for i in range(100)])
     inside = _fraction_inside(nees, 50)
@@ -519,10 +519,10 @@ def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     (estimation/noise.py) and should stay consistent. Told 0.5 m: 95% of steps inside, mean 4.01
     with the target model set (the single tracker: 95%, 4.07; 73% and 4.51 before the ring bank's
     velocity split: run 98 is restarted by the consistency monitor at 12 s, and its ring bank then
-    reached NEES 550). Told 2 m: 91% of steps inside, mean 3.81 (57% and 3.51 while the learned
-    noise stayed at its cautious reading after convergence, estimation/noise.py (N6)); over the
+    reached NEES 550). Told 2 m: 91.6% of steps inside, mean 3.81 (57% and 3.51 while the learned
+    noise stayed at its cautious reading after the start, estimation/noise.py (N6)); over the
     seed sets from 2000, 3000, 4000 and 5000 74-90%, means 3.74-3.91, where the truthful filter
-    gets 83-94%: a little below it, as a filter that starts told too much noise must be."""
+    gets 83-94% (7d54809): a little below it, as a filter that starts told too much noise must be."""
     def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
         return TrackerFilter(x0, q, sigma_r=told)
 
@@ -550,7 +550,7 @@ def test_nees_circle_geometry_mean_close_to_dof(circle_moving_nees: np.ndarray) 
     "88% of steps inside, mean NEES 4.15 after 5 s with the noise fixed at the truth, where a linear KF "
     "linearised at the true position on the same draws gets 93% and 4.00 (4-7% over five seed sets). "
     "With the learned range noise taken at face value once converged (estimation/noise.py (N6)) and "
-    "the target model set's widened covariance 84.0%, mean 4.14 (84-94%, 4.11-4.28 over five sets; "
+    "the target model set's widened covariance 85.2%, mean 4.13 (84-94%, 4.11-4.28 over five sets; "
     "90.4%, 4.02 while the learned noise stayed at its cautious reading, 2.4% conservative): not counted "
     "as met. Second-order terms, sigma points, an iterated update and a 5-component Gaussian sum "
     "were tried (docs/estimator.md)"))
