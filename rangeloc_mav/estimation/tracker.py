@@ -277,11 +277,11 @@ class TargetTracker:
 
         t = self.time_s
         if t is None:
-            return self._start(m, obs, sigma, cfg.init.mode, reinit_reason=None)
+            return self._start(m, obs, cfg.init.mode, reinit_reason=None)
         if m.time_s < t:
-            return self._start(m, obs, sigma, cfg.init.reinit_mode, "time went backwards")
+            return self._start(m, obs, cfg.init.reinit_mode, "time went backwards")
         if m.time_s - t > cfg.max_predict_gap:
-            return self._start(m, obs, sigma, cfg.init.reinit_mode, "gap longer than max_predict_gap")
+            return self._start(m, obs, cfg.init.reinit_mode, "gap longer than max_predict_gap")
 
         bank = self._bank
         hover_exit = False  # a ring bank that ran on a hover: start it again from this range
@@ -312,7 +312,7 @@ class TargetTracker:
                 self._refine(m, sigma, obs)
             health = self._ekf.health(cfg.max_position_sigma) if ok else None
         if not ok and math.isnan(nis):  # NaN in the filter, not an outlier
-            return self._start(m, obs, sigma, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
+            return self._start(m, obs, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
         if not ok:
             if hover_exit and self._bank is not None:
                 self._bank.defer_hover_exit()  # the next range asks again
@@ -320,15 +320,15 @@ class TargetTracker:
                 self._run_started = m.time_s
             if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
                 if self._can_inflate(m.time_s):
-                    return self._inflate(m, obs, sigma)
-                return self._start(m, obs, sigma, cfg.init.reinit_mode, "too many consecutive rejections")
+                    return self._inflate(m, obs)
+                return self._start(m, obs, cfg.init.reinit_mode, "too many consecutive rejections")
             return self._reject(Rejection(m.time_s, GATE_REASON, m.range_m, nis), count_toward_reinit=True)
         if health is not None:
-            return self._start(m, obs, sigma, cfg.init.reinit_mode, f"unhealthy: {health}")
+            return self._start(m, obs, cfg.init.reinit_mode, f"unhealthy: {health}")
         self._consecutive_rejections = 0
         if hover_exit:
             log.debug("ring bank started again at t=%.3f: the observer left its hover", m.time_s)
-            up = self._start(m, obs, sigma, "ring", reinit_reason=None)
+            up = self._start(m, obs, "ring", reinit_reason=None)
             assert self._bank is not None
             self._bank.after_hover = True  # a slow drift must not start it again and again
             return up
@@ -351,7 +351,7 @@ class TargetTracker:
                 if mean > cfg.consistency_nis:
                     why = f"inconsistent: mean NIS {mean:.1f} over the last {cfg.consistency_window} ranges"
                     if not self._can_widen(m.time_s):
-                        return self._start(m, obs, sigma, cfg.init.reinit_mode, why)
+                        return self._start(m, obs, cfg.init.reinit_mode, why)
                     self._widen(m, why)
                     self.accepted += 1
                     return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
@@ -415,7 +415,7 @@ class TargetTracker:
         self._nis_t.clear()
         self._batch = None
 
-    def _inflate(self, m: RangeMeasurement, obs: Geometry, sigma: float) -> TrackerUpdate:
+    def _inflate(self, m: RangeMeasurement, obs: Geometry) -> TrackerUpdate:
         """A run of rejections from a single EKF: the target manoeuvred, or the sensor sends a burst
         of outliers, or the filter is wrong. Keep the state (it was right a moment ago; a ring
         restart throws that away) and widen the covariance so that the current range fits:
@@ -449,7 +449,7 @@ class TargetTracker:
         ekf.kf.P = p + np.diag([d * d, d * d, sv * sv, sv * sv])
         ok, _nis, _ = ekf.update(m.range_m, sigma, obs)  # ungated: the covariance was sized for it
         if not ok:
-            return self._start(m, obs, sigma, self.config.init.reinit_mode, "too many consecutive rejections")
+            return self._start(m, obs, self.config.init.reinit_mode, "too many consecutive rejections")
         self.accepted += 1
         return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
 
@@ -560,8 +560,7 @@ class TargetTracker:
         return TrackerUpdate(False, rejection, self._estimate(None), False, self._loglik)
 
     def _start(
-        self, m: RangeMeasurement, obs: Geometry, sigma: float, mode: str,
-        reinit_reason: str | None,
+        self, m: RangeMeasurement, obs: Geometry, mode: str, reinit_reason: str | None,
     ) -> TrackerUpdate:
         """(Re)start from measurement m: a ring bank around it, or the prior updated with it."""
         cfg = self.config
