@@ -122,7 +122,8 @@ def test_udpin_locks_on_the_autopilot_heartbeat_and_ignores_strays(tmp_path: Pat
             stray.sendto(MavCodec(2, 1).encode(ap_heartbeat()), addr)
             await until(lambda: link.stats.before_lock == 3)
             assert link.peer is None and got == []
-            assert link.send(m.heartbeat()) is False and link.stats.send_dropped == 1
+            assert link.send(m.heartbeat()) is False
+            assert (link.stats.send_no_peer, link.stats.send_dropped) == (1, 0)  # nowhere yet: no drop
 
             autopilot.sendto(ap.encode(ap_heartbeat()), addr)
             await until(lambda: len(got) == 1)

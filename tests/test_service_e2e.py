@@ -85,6 +85,8 @@ def test_target_localised_and_turn_limit_holds(
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M
     assert "tracking" in r["states"]
     assert r["ranges_accepted"] > 100
+    # a clean flight drops no frame (the first heartbeat, sent before the autopilot spoke, is no drop)
+    assert r["dropped_frames"] == 0
     # it flew the default, `plan` while the ring's hypotheses are apart and then tracked (RL_CMD family)
     families = {d.family for rec in read_tlog(r["tlog"]) if (d := mm.decode_decision_record(rec.msg))}
     assert FAMILY_CODES["plan"] in families and families - {FAMILY_CODES["plan"]}, families

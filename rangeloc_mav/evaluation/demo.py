@@ -400,6 +400,7 @@ def fly(args: argparse.Namespace) -> dict[str, Any]:
     result["ranges_accepted"] = counters.get("ranges_accepted")
     result["ranges_rejected"] = counters.get("ranges_rejected")
     result["ranges_rejected_by_reason"] = counters.get("ranges_rejected_by_reason")
+    result["dropped_frames"] = counters.get("dropped_frames")
     states = [s for s in result.get("states", []) if s != "stopped"]
     result["state"] = states[-1] if states else counters.get("state")
     result["plots"] = [] if args.no_plots else _plots(result.get("tlog"), out, cfg_path, truth)

@@ -21,7 +21,8 @@ Stream links (tcp, serial) go through the same inbox and drain but are never tri
 boundary can split a frame, so a chunk cannot be dropped without corrupting the next frame; TCP
 is lossless and flow-controlled (the sender waits), a serial line is slower than decoding.
 Sends never block: a transport whose write buffer is over 64 KiB drops the frame (counted
-in stats.send_dropped); that only happens when the link is wedged anyway.
+in stats.send_dropped); that only happens when the link is wedged anyway. A udpin link has
+nowhere to send before the autopilot's first heartbeat: those sends count in stats.send_no_peer.
 
 udpin peer locking: the peer is the sender of the first datagram that holds a HEARTBEAT
 from expect_system, component 1, autopilot != MAV_AUTOPILOT_INVALID. Until then nothing
@@ -181,7 +182,8 @@ class LinkStats:
     datagrams: int = 0  # datagrams (or stream reads) from the peer
     messages: int = 0  # dispatched to on_message
     sent: int = 0
-    send_dropped: int = 0  # not handed to the OS (no peer yet, buffer full, link down)
+    send_dropped: int = 0  # not handed to the OS (buffer full, link down)
+    send_no_peer: int = 0  # not sent: no peer yet (udpin before the autopilot's first heartbeat)
     stray: int = 0  # datagrams from other senders after the lock
     before_lock: int = 0  # datagrams before the peer was known (no autopilot heartbeat in them)
     callback_errors: int = 0
@@ -280,7 +282,11 @@ class MavlinkLink:
 
     def send_frame(self, frame: bytes) -> bool:
         if not self._transport.send(frame):
-            self._stats.send_dropped += 1
+            # a heartbeat due before the autopilot spoke (udpin) had nowhere to go: not a drop
+            if self._transport.peer is None:
+                self._stats.send_no_peer += 1
+            else:
+                self._stats.send_dropped += 1
             return False
         self._stats.sent += 1
         if self.tlog is not None:
