@@ -373,6 +373,14 @@ def test_outlier_burst_goes_back_to_the_kept_track(revert: int) -> None:
     if revert:
         assert tr.last_reinit_reason == "outlier run over: back to the track kept before the inflation"
         assert err < 0.5 and e.position_sigma_m < 3.0, (err, e.position_sigma_m)
+        # the track went back is the 12 s old one, not one born at the revert: a second burst at once
+        # inflates it again (with its shadow) rather than restarting a ring (inflate_min_track 5 s)
+        t1 = t
+        for k in range(1, n + 1):
+            t = t1 + k * DT
+            tr.process(RangeMeasurement(t, 65.0), (*_on_circle(t), 0.0))
+        assert tr.mode == "ekf" and tr.reinitialisations == 2, (tr.mode, tr.last_reinit_reason)
+        assert tr.last_reinit_reason == "too many consecutive rejections (covariance inflated)"
     else:
         assert err > 2.0, (err, e.position_sigma_m)  # the baseline really is worse
 

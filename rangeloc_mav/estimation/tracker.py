@@ -107,6 +107,7 @@ class TargetTracker:
         self._widened_at = -math.inf  # when the consistency monitor last widened (see _widen)
         self._single_since = math.inf  # when the current single EKF started (prior start or collapse)
         self._converged_since = math.inf  # when the single EKF's estimate first was converged
+        self._shadow_converged = (math.inf, False)  # _converged_since, _settled of the inflated track
         # the start is over: a single EKF, converged, the batch start done, not widened or inflated
         # since (noise_scale: the learned noise at face value, noise.py (N6))
         self._settled = False
@@ -435,6 +436,8 @@ class TargetTracker:
                   self._consecutive_rejections + 1)
         self._inflated_at = m.time_s
         self._consecutive_rejections = 0
+        # the shadow is the track of before: a revert gives it back its age and its settled noise
+        self._shadow_converged = (self._converged_since, self._settled)
         self._converged_since = math.inf
         self._settled = False
         sigma = self._range_sigma(m, obs)  # the cautious noise from this range on
@@ -474,6 +477,7 @@ class TargetTracker:
         log.debug("back to the pre-inflation track at t=%.3f after %d ranges it accepted", m.time_s,
                   self._shadow_run)
         self._ekf, self._shadow = self._shadow, None
+        self._converged_since, self._settled = self._shadow_converged  # its age: a later run inflates
         self._consecutive_rejections = 0
         self._nis.clear()
         self._nis_t.clear()
