@@ -377,3 +377,67 @@ def test_a_pilot_heartbeat_just_past_link_timeout_still_latches() -> None:
     for k in range(1, 11):  # the pilot flies on, everything fresh: no hold stream to engage into
         feed(s, 3.02 + 0.1 * k, mode_ours=False)
         assert s.stream == Stream.NONE
+
+
+def make_restarted(policy: str = "auto_engage", **eng: object) -> Supervisor:
+    """A run started with the state file's record of an engaged flight (flight_record.py)."""
+    return Supervisor(EngagementConfig(policy=policy, **eng), SAFETY, altitude=ALT,  # type: ignore[arg-type]
+                      engaged_before=True)
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_restart_in_the_air_never_auto_engages_the_flight_again(flavour: str) -> None:
+    """Restarted in the air (a crash), the service first hears its earlier run's flight armed in the
+    pilot's mode: auto_engage sends nothing, however long it waits. The PX4 hold stream is still
+    offered, so the pilot may select OFFBOARD; after a disarm, a new flight is auto-engaged."""
+    s = make_restarted(arm=True)
+    acts: list[object] = []
+    for k in range(100):
+        acts += feed(s, 0.1 * k, mode_ours=False, flavour=flavour, armed=True)
+    assert s.taken_back and s.flight_engaged
+    assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand | TakeoffCommand)]
+    assert s.state == State.STANDBY
+    assert s.stream == (Stream.HOLD if flavour == "px4" else Stream.NONE)
+    piloted = make_restarted(arm=True)  # the same start, and the pilot selects the mode: flown
+    feed(piloted, 0.0, mode_ours=False, flavour=flavour, armed=True)
+    feed(piloted, 0.1, mode_ours=True, flavour=flavour, armed=True)
+    assert piloted.state == State.INITIALISING and piloted.stream == Stream.GUIDANCE
+    feed(s, 10.0, mode_ours=False, flavour=flavour, armed=False)  # landed, disarmed: the record goes
+    assert not s.taken_back and not s.flight_engaged
+    acts = []
+    for k in range(1, 40):
+        acts += feed(s, 10.0 + 0.1 * k, mode_ours=False, flavour=flavour, armed=False)
+    assert any(isinstance(a, EngageCommand) for a in acts)  # a new flight
+
+
+def test_the_record_is_kept_while_engaged_and_dropped_on_the_ground() -> None:
+    """flight_engaged (what the state file says) turns on at the first engagement and off at the
+    disarm; a record from a flight first heard on the ground is dropped at once and engages as
+    usual; one first heard in our own mode (ArduPilot keeps GUIDED) flies on, as before."""
+    s = make("auto_engage")
+    feed(s, 0.0, mode_ours=False, armed=False)
+    assert not s.flight_engaged
+    feed(s, 0.1, mode_ours=True, armed=True)
+    assert s.flight_engaged
+    feed(s, 0.2, mode_ours=False, armed=True)  # the pilot: latched, still this flight
+    assert s.flight_engaged
+    feed(s, 0.3, mode_ours=False, armed=False)
+    assert not s.flight_engaged
+    grounded = make_restarted()
+    acts: list[object] = []
+    for k in range(40):
+        acts += feed(grounded, 0.1 * k, mode_ours=False, armed=False)
+    assert not grounded.flight_engaged and any(isinstance(a, EngageCommand) for a in acts)
+    ours = make_restarted()
+    feed(ours, 0.0, mode_ours=True, flavour="ardupilot", armed=True)
+    assert not ours.taken_back and ours.stream == Stream.GUIDANCE
+
+
+def test_a_first_start_auto_engages_a_vehicle_already_flying() -> None:
+    """Without a record (the service's first run for this flight, the stub started in the air)
+    auto_engage selects the mode as it always did: the rule is about our own earlier flight."""
+    s = make("auto_engage")
+    acts: list[object] = []
+    for k in range(40):
+        acts += feed(s, 0.1 * k, mode_ours=False, armed=True)
+    assert not s.taken_back and any(isinstance(a, EngageCommand) for a in acts)

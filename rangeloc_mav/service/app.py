@@ -38,6 +38,7 @@ from rangeloc_mav.mavlink.link import LinkStats, MavlinkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter
 from rangeloc_mav.mavlink.transport import LinkError
 from rangeloc_mav.pose_history import PoseHistory
+from rangeloc_mav.service.flight_record import FlightRecord, record_path
 from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer
 from rangeloc_mav.service.supervisor import (
     STATE_CODES,
@@ -109,7 +110,11 @@ class Service:
         g = config.guidance
         self.localiser = Localiser(config.estimator, g.core(), min_standoff=config.safety.min_standoff)
         self.poses = PoseHistory()
-        self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude, now=0.0)
+        # auto_engage only: with wait_for_pilot the service never selects the mode, restarted or not
+        auto = config.engagement.policy == "auto_engage"
+        self.flight_record = FlightRecord(record_path(config.logging.tlog_dir) if auto else None)
+        self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude, now=0.0,
+                                     engaged_before=self.flight_record.recorded)
         self.filter = mm.MessageFilter(
             autopilot_system=config.autopilot.system_id,
             autopilot_component=config.autopilot.component_id,
@@ -434,6 +439,10 @@ class Service:
             self._ready_sent = True
             self.notifier.ready(self._status_line())
             log.info("autopilot link up: READY")
+            if self.supervisor.taken_back:
+                log.warning("this flight was engaged by an earlier run and is now in %s: auto_engage "
+                            "sends no mode, arm or takeoff command until the vehicle disarms "
+                            "(the pilot may select the mode)", status.mode_name or "another mode")
 
     def _position_missing(self, now: float) -> bool:
         return self._last_position_rx is None or now - self._last_position_rx > 2.0
@@ -570,6 +579,7 @@ class Service:
                 self._carry_out(self._pending.pop(0))
         finally:
             self._applying = False
+        self.flight_record.sync(self.supervisor.flight_engaged)
 
     def _carry_out(self, a: Any) -> None:
         sys_id, comp = self.config.autopilot.system_id, self.config.autopilot.component_id

@@ -22,7 +22,11 @@ Rules that never bend:
 - A latch clears when the vehicle disarms (a new flight), on `resume_after_failsafe` for
   failsafe latches once data is fresh again, and when the pilot selects the mode again while
   we send nothing (possible on ArduPilot; PX4 refuses OFFBOARD without setpoints).
-- auto_engage sends mode/arm/takeoff commands only before the first engagement of this run.
+- auto_engage sends mode/arm/takeoff commands only before the first engagement of this run, and
+  never in a flight that an earlier run of the service engaged (`engaged_before`, from the state
+  file the shell keeps): a service that systemd restarted in the air, after a pilot's takeover or
+  after its own crash let the autopilot's failsafe take over, first hears the vehicle armed in
+  another mode and leaves it there until it disarms. The pilot may still select the mode.
 """
 
 from __future__ import annotations
@@ -142,6 +146,7 @@ class Supervisor:
         *,
         altitude: float,
         now: float = 0.0,
+        engaged_before: bool = False,
     ) -> None:
         self.engagement = engagement
         self.safety = safety
@@ -176,6 +181,10 @@ class Supervisor:
         self._last_takeoff_cmd: float | None = None
         self._armed_once = False  # armed while engaged: auto-arm is done for this run
         self._takeoff_done = False
+        # This flight was engaged, by this run or (engaged_before) an earlier one, and has not been
+        # disarmed since: what the shell's state file records.
+        self._flight_engaged = engaged_before
+        self._taken_back = False  # an earlier run's flight, first heard in another mode: no auto_engage
 
     # --- events -------------------------------------------------------------------------------
 
@@ -188,11 +197,16 @@ class Supervisor:
         # the pilot's mode must still latch, not read as "it was not ours").
         was_ours = self._mode_ours and (self._link_up(now) or self.state in ENGAGED_STATES)
         was_armed = self._armed
+        if self._hb_time is None:  # the first heartbeat of this run
+            self._taken_back = self._flight_engaged and armed and not mode_ours
+            self._flight_engaged = self._flight_engaged and armed  # on the ground: a new flight
         self._hb_time, self._flavour = now, flavour
         self._mode_ours, self._mode_name, self._armed = mode_ours, mode_name, armed
         actions: list[Action] = []
-        if was_armed and not armed and self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
-            self._latch = None  # disarmed: the flight is over, a new engagement is the pilot's
+        if was_armed and not armed:  # disarmed: the flight is over
+            self._flight_engaged = self._taken_back = False
+            if self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
+                self._latch = None  # a new engagement is the pilot's
         if was_ours and not mode_ours and self.state in ENGAGED_STATES:
             self._set_latch(_PILOT, f"pilot took over ({mode_name or 'mode changed'})")
         elif (
@@ -257,6 +271,17 @@ class Supervisor:
         return self._flavour
 
     @property
+    def flight_engaged(self) -> bool:
+        """This flight has been engaged (by this run or an earlier one) and not disarmed since: the
+        shell keeps it in a file, so that a restarted service knows (`engaged_before`)."""
+        return self._flight_engaged
+
+    @property
+    def taken_back(self) -> bool:
+        """An earlier run's flight, first heard armed in another mode: auto_engage sends nothing."""
+        return self._taken_back
+
+    @property
     def latched(self) -> str | None:
         return self._latch
 
@@ -304,6 +329,8 @@ class Supervisor:
             self.changes.append(change)
             actions.append(change)
         self.state, self.stream, self.reason = state, stream, reason
+        if state in ENGAGED_STATES:
+            self._flight_engaged = True
         actions += self._engagement_actions(now)
         return actions
 
@@ -361,7 +388,8 @@ class Supervisor:
     def _engagement_actions(self, now: float) -> list[Action]:
         """auto_engage: mode, arm and takeoff commands, before the first engagement of this run only."""
         e = self.engagement
-        if e.policy != "auto_engage" or self._latch is not None or not self._link_up(now):
+        if e.policy != "auto_engage" or self._latch is not None or self._taken_back \
+                or not self._link_up(now):
             return []
         actions: list[Action] = []
         if not self._mode_ours and not self._engaged_once and self.state == State.STANDBY:

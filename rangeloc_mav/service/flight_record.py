@@ -1,0 +1,64 @@
+"""The engaged-flight record: a file that tells a restarted service its vehicle's flight was
+engaged by an earlier run, so that `auto_engage` does not take it back (supervisor.py,
+`engaged_before`).
+
+The supervisor's latches live in memory. A service that systemd restarts in the air (a crash)
+would otherwise first hear the vehicle in the pilot's mode, or in the mode the autopilot's
+failsafe chose when our setpoints stopped, and auto-engage it again. The record is written when
+a flight is first engaged and removed when the vehicle disarms (or is first heard disarmed). A
+record left by a flight the service never saw end (power cut in the air) only stops auto_engage
+for the next flight that is first heard armed: it fails on the safe side.
+
+Where: the systemd unit's StateDirectory ($STATE_DIRECTORY), else the tlog directory; with
+neither, no record (a restart then auto-engages as a first start would). Writing it never stops
+the service: an error is logged once and the record is tried again at the next change.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from datetime import UTC, datetime
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+FILE_NAME = "engaged-flight.json"
+
+
+def record_path(tlog_dir: str | None, environ: dict[str, str] | None = None) -> Path | None:
+    """$STATE_DIRECTORY's first entry (systemd may list several, colon-separated), else tlog_dir."""
+    env = os.environ if environ is None else environ
+    state = env.get("STATE_DIRECTORY", "").split(":")[0]
+    if state:
+        return Path(state) / FILE_NAME
+    return Path(tlog_dir) / FILE_NAME if tlog_dir else None
+
+
+class FlightRecord:
+    """`recorded`: the file exists (read once at start); `sync(engaged)` makes the file say so."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.recorded = path is not None and path.is_file()
+        self._warned = False
+
+    def sync(self, engaged: bool) -> None:
+        if self.path is None or engaged == self.recorded:
+            return
+        try:
+            if engaged:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = self.path.with_suffix(".tmp")
+                tmp.write_text(json.dumps({"engaged_at": datetime.now(UTC).isoformat(), "pid": os.getpid()}))
+                os.replace(tmp, self.path)  # a crash mid-write leaves the old state, not half a file
+            else:
+                self.path.unlink(missing_ok=True)
+        except OSError as exc:
+            if not self._warned:
+                self._warned = True
+                log.error("engaged-flight record %s: %s (a restart in the air may auto-engage again)",
+                          self.path, exc)
+            return
+        self.recorded = engaged
