@@ -6,6 +6,7 @@ import pytest
 
 from rangeloc_mav.config import EngagementConfig, SafetyConfig
 from rangeloc_mav.service.supervisor import (
+    RESELECT_CONFIRM_S,
     TRACKING_EXIT_FACTOR,
     TRACKING_HOLD_S,
     ArmCommand,
@@ -166,12 +167,33 @@ def test_pilot_mode_change_stops_at_once_and_never_reengages() -> None:
 
 
 def test_ardupilot_pilot_reselecting_guided_is_their_choice() -> None:
+    """Once every heartbeat has shown GUIDED for RESELECT_CONFIRM_S (two at ArduPilot's 4 Hz)."""
     s = make()
     feed(s, 0.0, mode_ours=True, flavour="ardupilot", converged=True)
     feed(s, 1.0, mode_ours=False, flavour="ardupilot")
     assert s.stream == Stream.NONE
     feed(s, 2.0, mode_ours=True, flavour="ardupilot", converged=True)
+    assert s.stream == Stream.NONE and s.latched == "pilot"
+    feed(s, 2.0 + RESELECT_CONFIRM_S, mode_ours=True, flavour="ardupilot", converged=True)
     assert (s.state, s.stream) == (State.TRACKING, Stream.GUIDANCE)
+
+
+@pytest.mark.parametrize("late", [[1.05], [1.05, 1.06, 1.07], [1.1, 1.35, 1.6]])
+def test_late_heartbeats_in_our_mode_do_not_clear_a_pilot_latch(late: list[float]) -> None:
+    """After the pilot's LOITER, heartbeats still showing GUIDED arrive late: one, a burst, or
+    interleaved with the real ones over a second route (each real one, showing LOITER, follows
+    a late copy). None of them clears the latch: nothing is streamed."""
+    s = make()
+    feed(s, 0.0, mode_ours=True, flavour="ardupilot", converged=True)
+    feed(s, 1.0, mode_ours=False, flavour="ardupilot")
+    assert s.latched == "pilot"
+    streams = []
+    for t in late:
+        s.heartbeat(t, flavour="ardupilot", mode_ours=True, armed=True, mode_name="GUIDED")  # a late copy
+        streams.append(s.stream)
+        feed(s, t + 0.01, mode_ours=False, flavour="ardupilot")  # the real one after it
+        streams.append(s.stream)
+    assert set(streams) == {Stream.NONE} and s.latched == "pilot"
 
 
 @pytest.mark.parametrize("stale", ["position", "range"])

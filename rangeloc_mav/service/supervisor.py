@@ -21,7 +21,8 @@ Rules that never bend:
   setpoints resume after its failsafe, so resuming is a decision (`resume_after_failsafe`).
 - A latch clears when the vehicle disarms (a new flight), on `resume_after_failsafe` for
   failsafe latches once data is fresh again, and when the pilot selects the mode again while
-  we send nothing (possible on ArduPilot; PX4 refuses OFFBOARD without setpoints).
+  we send nothing, shown by every heartbeat for RESELECT_CONFIRM_S (possible on ArduPilot; PX4
+  refuses OFFBOARD without setpoints).
 - auto_engage sends mode/arm/takeoff commands only before the first engagement of this run, and
   never in a flight that an earlier run of the service engaged (`engaged_before`, from the state
   file the shell keeps): a service that systemd restarted in the air, after a pilot's takeover or
@@ -108,6 +109,11 @@ _SHUTDOWN = "shutdown"
 
 # PX4 enters OFFBOARD only after setpoints streamed for about 1 s (MAVLINK.md); wait a bit longer.
 PX4_PRESTREAM_S = 1.5
+# A pilot latch clears when the pilot selects our mode again while we send nothing, once every
+# heartbeat has shown it for this long: one heartbeat that comes late, or a late burst over a second
+# route (a range_link that also carries the autopilot), still showing our mode after the pilot's,
+# must not clear it (docs/service-behaviour.md). Two ArduPilot heartbeats at 4 Hz, one at 1 Hz.
+RESELECT_CONFIRM_S = 0.5
 # Resend an unanswered auto-engage command after this long.
 COMMAND_RETRY_S = 2.0
 # Horizontal guidance waits while the vehicle is this far below the guidance altitude.
@@ -159,6 +165,7 @@ class Supervisor:
         self._hb_time: float | None = None
         self._flavour: str | None = None
         self._mode_ours = False
+        self._ours_since = math.inf  # since when every heartbeat has shown our mode (inf: the last did not)
         self._mode_name = ""
         self._armed = False
         self._pos_time: float | None = None
@@ -201,6 +208,10 @@ class Supervisor:
             self._taken_back = self._flight_engaged and armed and not mode_ours
             self._flight_engaged = self._flight_engaged and armed  # on the ground: a new flight
         self._hb_time, self._flavour = now, flavour
+        if not mode_ours:
+            self._ours_since = math.inf
+        elif self._ours_since == math.inf:
+            self._ours_since = now  # the first of a run of heartbeats in our mode
         self._mode_ours, self._mode_name, self._armed = mode_ours, mode_name, armed
         actions: list[Action] = []
         if was_armed and not armed:  # disarmed: the flight is over
@@ -210,7 +221,8 @@ class Supervisor:
         if was_ours and not mode_ours and self.state in ENGAGED_STATES:
             self._set_latch(_PILOT, f"pilot took over ({mode_name or 'mode changed'})")
         elif (
-            not was_ours and mode_ours and self._latch == _PILOT and self.stream == Stream.NONE
+            mode_ours and self._latch == _PILOT and self.stream == Stream.NONE
+            and now - self._ours_since >= RESELECT_CONFIRM_S
         ):
             self._latch = None  # the pilot selected the mode while we sent nothing: their choice
         if mode_ours:
