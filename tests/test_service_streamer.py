@@ -365,3 +365,37 @@ def test_ranges_that_cannot_be_placed_go_stale_and_stop_the_last_command() -> No
     assert not late, f"{len(late)} setpoints after the ranges went unusable at {lag_from:.2f} s"
     assert svc.supervisor.state == State.FAILSAFE and "range data stale" in svc.supervisor.reason
     assert svc.ranges_rejected["no position at range time"] > 100
+
+
+def test_an_autopilot_reboot_does_not_set_the_sitl_service_clock_back() -> None:
+    """time_scale 8 (SITL): the service clock follows time_boot_ms. The autopilot reboots at 100 s
+    (its clock starts again at 0.3 s): the service clock goes on from ~100 s, so a position stored
+    before the reboot reads 0-1 s old and then stale, never as a fact from the future (a negative
+    age, fresh). Before, the clock went back to 0.3 s and that position read 99.7 s *younger* than
+    now for 100 s. Real pymavlink frames through the service's handler."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from rangeloc_mav.mavlink.codec import MavCodec
+
+    cfg = from_mapping(AppConfig, {"logging": {"tlog_dir": None}, "link": {"url": "udpin:127.0.0.1:9"},
+                                   "time_scale": 8.0})
+    ap, dec = mavlink2.MAVLink(None, 1, 1), MavCodec(1, 191)
+
+    def position(ms: int) -> Any:
+        msg = mavlink2.MAVLink_local_position_ned_message(ms, 0.0, 0.0, -15.0, 0.0, 0.0, 0.0)
+        return dec.decode(bytes(msg.pack(ap)))[0]
+
+    async def main() -> list[float]:
+        svc = Service(cfg, install_signals=False)
+        clocks = []
+        for ms in (99_000, 100_000, 300, 1_300, 2_300):
+            svc._handle(position(ms))
+            clocks.append(svc.now())
+        return clocks
+
+    clocks = asyncio.run(main())
+    print("service clock at each frame:", [round(c, 2) for c in clocks])
+    assert all(b >= a for a, b in itertools.pairwise(clocks)), clocks  # never back
+    assert clocks[1] == pytest.approx(100.0, abs=0.5)
+    assert clocks[2] == pytest.approx(clocks[1], abs=0.5)  # goes on from where it was
+    assert clocks[4] - clocks[2] == pytest.approx(2.0, abs=0.5)  # then at the rebooted clock's rate

@@ -68,6 +68,9 @@ MESSAGE_RATES: dict[int, float] = {
 }
 HEARTBEAT_PERIOD_S = 1.0  # our own HEARTBEAT (vehicle clock)
 REQUEST_RETRY_S = 5.0  # re-request rates while no position arrives
+# A time_boot_ms this far behind the last one is an autopilot reboot (in SITL, for the service
+# clock), not messages that arrived out of order.
+REBOOT_BACKSTEP_S = 1.0
 TICK_PERIOD_S = 0.05  # supervisor timeouts are checked this often (vehicle clock)
 STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
 FAMILY_CODES = {family: code for code, family in enumerate(get_args(Family))}  # RL_CMD `family`
@@ -150,7 +153,10 @@ class Service:
         self._stop = asyncio.Event()
         self._stop_reason = "stopped"
         self._tasks: list[asyncio.Task[None]] = []
-        self._vehicle_time: tuple[float, float] | None = None  # (time_boot_ms / 1000, monotonic)
+        # (service s, monotonic) at the last time_boot_ms
+        self._vehicle_time: tuple[float, float] | None = None
+        self._boot_s: float | None = None  # the last time_boot_ms / 1000 heard
+        self._boot_offset = 0.0  # service s - boot s: grows at each reboot, so the clock never goes back
         self._pending: list[Any] = []  # supervisor actions not carried out yet (_apply)
         self._applying = False
         # Position resets by cause (PositionEvent.reset: "origin moved" = an accepted position jump,
@@ -172,7 +178,9 @@ class Service:
         """The service clock, s. On a vehicle (time_scale 1): monotonic time since start. In SITL
         (time_scale K != 1): the autopilot's last time_boot_ms plus K x the wall time since it, so
         the clock follows a stub that falls behind its nominal speed-up under load (data would
-        otherwise look stale) and still advances when the link is silent (link loss is noticed)."""
+        otherwise look stale) and still advances when the link is silent (link loss is noticed).
+        An autopilot reboot (time_boot_ms back by more than REBOOT_BACKSTEP_S) does not set it back:
+        it goes on from where it was."""
         wall = time.monotonic()
         scale = self.config.time_scale
         if scale == 1.0 or self._vehicle_time is None:
@@ -357,7 +365,13 @@ class Service:
                 and msg.get_srcComponent() == self.config.autopilot.component_id:
             ms = getattr(msg, "time_boot_ms", None)
             if isinstance(ms, int):
-                self._vehicle_time = (ms / 1000.0, time.monotonic())
+                boot_s = ms / 1000.0
+                if self._boot_s is not None and boot_s < self._boot_s - REBOOT_BACKSTEP_S:
+                    # the autopilot rebooted: its clock starts again near 0, the service clock goes on
+                    # from now, so that what was stored before reads old (stale), not in the future
+                    self._boot_offset = self.now() - boot_s
+                self._boot_s = boot_s
+                self._vehicle_time = (boot_s + self._boot_offset, time.monotonic())
         ev = self.filter.classify(msg)
         now = self.now()
         if isinstance(ev, mm.RangeEvent):
