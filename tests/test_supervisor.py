@@ -410,8 +410,10 @@ def make_restarted(policy: str = "auto_engage", **eng: object) -> Supervisor:
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_a_restart_in_the_air_never_auto_engages_the_flight_again(flavour: str) -> None:
     """Restarted in the air (a crash), the service first hears its earlier run's flight armed in the
-    pilot's mode: auto_engage sends nothing, however long it waits. The PX4 hold stream is still
-    offered, so the pilot may select OFFBOARD; after a disarm, a new flight is auto-engaged."""
+    pilot's mode: auto_engage sends nothing, however long it waits, and not after the pilot lands
+    and disarms either (ArduPilot SITL, flown: the restarted service asked for GUIDED on the landed
+    vehicle, and with `arm: true` would have armed it). The earlier run's engagement counts as this
+    run's. The PX4 hold stream is still offered, so the pilot may select OFFBOARD."""
     s = make_restarted(arm=True)
     acts: list[object] = []
     for k in range(100):
@@ -425,11 +427,11 @@ def test_a_restart_in_the_air_never_auto_engages_the_flight_again(flavour: str) 
     feed(piloted, 0.1, mode_ours=True, flavour=flavour, armed=True)
     assert piloted.state == State.INITIALISING and piloted.stream == Stream.GUIDANCE
     feed(s, 10.0, mode_ours=False, flavour=flavour, armed=False)  # landed, disarmed: the record goes
-    assert not s.taken_back and not s.flight_engaged
+    assert not s.flight_engaged
     acts = []
     for k in range(1, 40):
         acts += feed(s, 10.0 + 0.1 * k, mode_ours=False, flavour=flavour, armed=False)
-    assert any(isinstance(a, EngageCommand) for a in acts)  # a new flight
+    assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand | TakeoffCommand)]
 
 
 def test_the_record_is_kept_while_engaged_and_dropped_on_the_ground() -> None:

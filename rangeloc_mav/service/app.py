@@ -455,8 +455,8 @@ class Service:
             log.info("autopilot link up: READY")
             if self.supervisor.taken_back:
                 log.warning("this flight was engaged by an earlier run and is now in %s: auto_engage "
-                            "sends no mode, arm or takeoff command until the vehicle disarms "
-                            "(the pilot may select the mode)", status.mode_name or "another mode")
+                            "sends no mode, arm or takeoff command in this run, as after its own "
+                            "engagement (the pilot may select the mode)", status.mode_name or "another mode")
 
     def _position_missing(self, now: float) -> bool:
         return self._last_position_rx is None or now - self._last_position_rx > 2.0

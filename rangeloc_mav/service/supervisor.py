@@ -24,10 +24,11 @@ Rules that never bend:
   we send nothing, shown by every heartbeat for RESELECT_CONFIRM_S (possible on ArduPilot; PX4
   refuses OFFBOARD without setpoints).
 - auto_engage sends mode/arm/takeoff commands only before the first engagement of this run, and
-  never in a flight that an earlier run of the service engaged (`engaged_before`, from the state
-  file the shell keeps): a service that systemd restarted in the air, after a pilot's takeover or
-  after its own crash let the autopilot's failsafe take over, first hears the vehicle armed in
-  another mode and leaves it there until it disarms. The pilot may still select the mode.
+  an earlier run's engagement of the flight still under way counts as this run's
+  (`engaged_before`, from the state file the shell keeps, and the vehicle first heard armed): a
+  service that systemd restarted in the air, after a pilot's takeover or after its own crash let
+  the autopilot's failsafe take over, leaves the vehicle in the mode it finds, and does not arm
+  or take off again after the pilot lands it. The pilot may still select the mode.
 """
 
 from __future__ import annotations
@@ -191,7 +192,7 @@ class Supervisor:
         # This flight was engaged, by this run or (engaged_before) an earlier one, and has not been
         # disarmed since: what the shell's state file records.
         self._flight_engaged = engaged_before
-        self._taken_back = False  # an earlier run's flight, first heard in another mode: no auto_engage
+        self._taken_back = False  # this run started on an earlier run's flight, in another mode
 
     # --- events -------------------------------------------------------------------------------
 
@@ -205,7 +206,9 @@ class Supervisor:
         was_ours = self._mode_ours and (self._link_up(now) or self.state in ENGAGED_STATES)
         was_armed = self._armed
         if self._hb_time is None:  # the first heartbeat of this run
-            self._taken_back = self._flight_engaged and armed and not mode_ours
+            if self._flight_engaged and armed:  # an earlier run's flight, under way: engaged, as if by us
+                self._engaged_once = self._armed_once = self._takeoff_done = True
+                self._taken_back = not mode_ours
             self._flight_engaged = self._flight_engaged and armed  # on the ground: a new flight
         self._hb_time, self._flavour = now, flavour
         if not mode_ours:
@@ -215,7 +218,7 @@ class Supervisor:
         self._mode_ours, self._mode_name, self._armed = mode_ours, mode_name, armed
         actions: list[Action] = []
         if was_armed and not armed:  # disarmed: the flight is over
-            self._flight_engaged = self._taken_back = False
+            self._flight_engaged = False
             if self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
                 self._latch = None  # a new engagement is the pilot's
         if was_ours and not mode_ours and self.state in ENGAGED_STATES:
@@ -290,7 +293,8 @@ class Supervisor:
 
     @property
     def taken_back(self) -> bool:
-        """An earlier run's flight, first heard armed in another mode: auto_engage sends nothing."""
+        """This run started on an earlier run's flight, armed in another mode (the pilot's, or a
+        failsafe's): auto_engage sends nothing in this run, as after any engagement of its own."""
         return self._taken_back
 
     @property
@@ -400,8 +404,7 @@ class Supervisor:
     def _engagement_actions(self, now: float) -> list[Action]:
         """auto_engage: mode, arm and takeoff commands, before the first engagement of this run only."""
         e = self.engagement
-        if e.policy != "auto_engage" or self._latch is not None or self._taken_back \
-                or not self._link_up(now):
+        if e.policy != "auto_engage" or self._latch is not None or not self._link_up(now):
             return []
         actions: list[Action] = []
         if not self._mode_ours and not self._engaged_once and self.state == State.STANDBY:
