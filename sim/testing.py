@@ -16,10 +16,19 @@ from typing import Any
 
 
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nobody is bound to right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A UDP port on 127.0.0.1 that nobody is bound to right now.
+
+    Under pytest-xdist (PYTEST_XDIST_WORKER gwK of PYTEST_XDIST_WORKER_COUNT N) only ports with
+    port % N == K: two workers that each pick a port between their checks and their binds never
+    pick the same one."""
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER", ""), os.environ.get("PYTEST_XDIST_WORKER_COUNT", "")
+    residue, modulus = (int(worker[2:]), int(count)) if worker[2:].isdigit() and count.isdigit() else (0, 1)
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port % modulus == residue:
+            return port
 
 
 def stop_process(proc: subprocess.Popen[Any], timeout: float = 5.0, sig: int = signal.SIGTERM) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from concurrent.futures import Executor
 from pathlib import Path
 
 import numpy as np
@@ -139,14 +140,14 @@ def test_closed_loop_band_holds_turn_limit_and_few_switches() -> None:
         assert changes <= 30, changes  # 600 decisions; an edge that chatters switches hundreds of times
 
 
-def test_slow_observer_band_beats_the_paper_law() -> None:
+def test_slow_observer_band_beats_the_paper_law(process_pool: Executor) -> None:
     """The issue's failure: the paper's law is slow to find the target, the band is not. On these 20
     runs the law's RMSE at 10 / 20 / 30 s is 15.0 / 7.5 / 2.0 m against band's 4.4 / 3.1 / 0.35 m
     (with the target model set, estimation/model_set.py; before it the law had 13.7 m at 20 s).
     (Before the prior bank, initiator.prior_arc, the law also lost some runs for good: 18 m at
     60 s over 100 runs; now 0.49 m at 60 s on these 20.)"""
     scn = load_scenario(SLOW)
-    band = run_monte_carlo(scn, "band", runs=20, seed=0)
-    law = run_monte_carlo(scn, "analytic", runs=20, seed=0)
+    band = run_monte_carlo(scn, "band", runs=20, seed=0, executor=process_pool)
+    law = run_monte_carlo(scn, "analytic", runs=20, seed=0, executor=process_pool)
     assert band.rmse_at(30.0) < 5.0 and band.rmse_at(60.0) < 3.0
     assert all(law.rmse_at(t) > 2.0 * band.rmse_at(t) for t in (10.0, 20.0, 30.0))

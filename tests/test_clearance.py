@@ -4,6 +4,7 @@ safety.min_standoff, judged on the measured range as well as the estimate."""
 from __future__ import annotations
 
 import math
+from concurrent.futures import Executor
 
 import numpy as np
 import pytest
@@ -283,7 +284,7 @@ def test_the_localiser_applies_the_rule_to_every_strategy() -> None:
 
 
 @pytest.mark.slow
-def test_no_strategy_comes_inside_the_standoff_on_the_horizontal_campaign() -> None:
+def test_no_strategy_comes_inside_the_standoff_on_the_horizontal_campaign(process_pool: Executor) -> None:
     """The shipped multicopter campaign flown in the plane (where a pass can be a collision),
     every strategy: no true range below safety.min_standoff (5 m). Before the rule, band passed
     0.62 m from a parked target (geometry 2 run 2 of seed 0: a wrong collapse 19 m off) and
@@ -296,7 +297,8 @@ def test_no_strategy_comes_inside_the_standoff_on_the_horizontal_campaign() -> N
 
     spec = load_campaign_spec(config_file("campaigns", "multicopter.yaml"))
     spec = dataclasses.replace(spec, sensor=dataclasses.replace(spec.sensor, geometry="horizontal"))
-    result = run_campaign(spec, ("analytic", "band", "orbit", "plan"), geometries=8, runs=3, seed=0)
+    result = run_campaign(spec, ("analytic", "band", "orbit", "plan"), geometries=8, runs=3, seed=0,
+                          executor=process_pool)
     closest = {s: result.summary(s).min_range_m for s in result.strategies}
     assert min(closest.values()) >= SafetyConfig().min_standoff, closest
 

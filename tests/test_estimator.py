@@ -8,7 +8,9 @@ its own.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from concurrent.futures import Executor
 
 import numpy as np
 import pytest
@@ -491,23 +493,34 @@ def test_estimate_at_predicts_without_changing_state() -> None:
 # --- closed-loop simulation ---------------------------------------------------------------------
 
 
-def _nees_runs(moving: bool, runs: int, steps: int) -> np.ndarray:
+def _nees_runs(pool: Executor, moving: bool, runs: int, steps: int) -> np.ndarray:
     q = 0.05 if moving else 1e-3  # the "stationary" target random-walks with a tiny q, as modelled
-    return np.array([circle_run(1000 + i, moving, q, q, steps).nees for i in range(runs)])
+    fly = functools.partial(circle_run, moving=moving, q_true=q, q_filter=q, steps=steps)
+    return np.array([r.nees for r in pool.map(fly, range(1000, 1000 + runs))])
+
+
+@dataclasses.dataclass(frozen=True)
+class _ToldFilter:
+    """The tracker told a range sigma `told` (a picklable FilterFactory, for the process pool)."""
+
+    told: float
+
+    def __call__(self, x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
+        return TrackerFilter(x0, q, sigma_r=self.told)
 
 
 def _fraction_inside(nees: np.ndarray, start: int) -> float:
     return band_fractions(nees, start).inside
 
 
-def test_nees_consistency_stationary() -> None:
+def test_nees_consistency_stationary(process_pool: Executor) -> None:
     # 40 s on a 40 m circle at 0.25 rad/s; "after convergence" = after 15 s (0.6 of a loop)
-    nees = _nees_runs(False, 100, 400)
+    nees = _nees_runs(process_pool, False, 100, 400)
     inside = _fraction_inside(nees, 150)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
 
 
-def test_nees_consistency_moving() -> None:
+def test_nees_consistency_moving(process_pool: Executor) -> None:
     """Issue 3's moving-target NEES on the paper's Section 5 scenario in closed loop: the law flying
     on the tracker's estimate (evaluation/nees.py law_run). Seeds, prior (drawn from itself), q and
     judged window (after 5 s) are the circle run's below; only the observer's path differs. The
@@ -515,14 +528,15 @@ def test_nees_consistency_moving() -> None:
     NEES 3.96 after 5 s; the 100-seed sets from 2000, 3000, 4000 and 5000: 83-94%, means 3.88-4.06
     on 7d54809 (92.4% and 3.85 here, 79-92% over other sets, while the learned noise stayed at its cautious
     reading, estimation/noise.py (N6); benchmarks/nees_study.py; docs/estimator.md)."""
-    nees = np.array([law_run(1000 + i, 300)[0].nees for i in range(100)])
+    fly = functools.partial(law_run, steps=300)
+    nees = np.array([r.nees for r, _ in process_pool.map(fly, range(1000, 1100))])
     inside = _fraction_inside(nees, 50)
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
     assert 3.6 <= float(nees[:, 50:].mean()) <= 4.4  # unbiased, not just inside on average
 
 
 @pytest.mark.parametrize("told", [0.5, 2.0])
-def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
+def test_nees_consistency_moving_with_the_noise_learned(told: float, process_pool: Executor) -> None:
     """The same runs with the tracker told a range sigma 2x off the truth (1 m): it learns the noise
     (estimation/noise.py) and should stay consistent. Told 0.5 m: 95% of steps inside, mean 4.01
     with the target model set (the single tracker: 95%, 4.07; 73% and 4.51 before the ring bank's
@@ -531,10 +545,8 @@ def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
     noise stayed at its cautious reading after the start, estimation/noise.py (N6)); over the
     seed sets from 2000, 3000, 4000 and 5000 74-90%, means 3.74-3.91, where the truthful filter
     gets 83-94% (7d54809): a little below it, as a filter that starts told too much noise must be."""
-    def told_filter(x0: np.ndarray, p0: np.ndarray, q: float) -> TrackerFilter:
-        return TrackerFilter(x0, q, sigma_r=told)
-
-    nees = np.array([law_run(1000 + i, 300, make_filter=told_filter)[0].nees for i in range(100)])
+    fly = functools.partial(law_run, steps=300, make_filter=_ToldFilter(told))
+    nees = np.array([r.nees for r, _ in process_pool.map(fly, range(1000, 1100))])
     inside = _fraction_inside(nees, 50)
     mean = float(nees[:, 50:].mean())
     print(f"told {told} m: {inside:.0%} of steps inside, mean NEES {mean:.2f}")
@@ -543,8 +555,8 @@ def test_nees_consistency_moving_with_the_noise_learned(told: float) -> None:
 
 
 @pytest.fixture(scope="module")
-def circle_moving_nees() -> np.ndarray:
-    return _nees_runs(True, 100, 300)
+def circle_moving_nees(process_pool: Executor) -> np.ndarray:
+    return _nees_runs(process_pool, True, 100, 300)
 
 
 def test_nees_circle_geometry_mean_close_to_dof(circle_moving_nees: np.ndarray) -> None:
@@ -567,10 +579,12 @@ def test_nees_circle_geometry_moving(circle_moving_nees: np.ndarray) -> None:
     assert inside >= 0.90, f"averaged NEES inside the 95% band for {inside:.0%} of steps"
 
 
-def test_outliers_raise_final_rmse_by_at_most_20_percent() -> None:
+def test_outliers_raise_final_rmse_by_at_most_20_percent(process_pool: Executor) -> None:
     runs, steps = 100, 300
-    clean = np.array([circle_run(2000 + i, True, 0.05, 0.05, steps).error[-1] for i in range(runs)])
-    dirty_runs = [circle_run(2000 + i, True, 0.05, 0.05, steps, outliers=0.05) for i in range(runs)]
+    fly = functools.partial(circle_run, moving=True, q_true=0.05, q_filter=0.05, steps=steps)
+    seeds = range(2000, 2000 + runs)
+    clean = np.array([r.error[-1] for r in process_pool.map(fly, seeds)])
+    dirty_runs = list(process_pool.map(functools.partial(fly, outliers=0.05), seeds))
     dirty = np.array([r.error[-1] for r in dirty_runs])
     rmse_c, rmse_d = math.sqrt(np.mean(clean**2)), math.sqrt(np.mean(dirty**2))
     assert rmse_d <= 1.2 * rmse_c, (rmse_c, rmse_d)
@@ -638,8 +652,9 @@ def _converged_within(err: np.ndarray, limit: float = 2.0, hold: int = 10) -> bo
     return bool((np.convolve(below, np.ones(hold, dtype=int), "valid") == hold).any())
 
 
-def test_ring_init_converges_from_paper_geometry() -> None:
-    ok = [_converged_within(_ring_run(3000 + i, False, 15.0)) for i in range(100)]
+def test_ring_init_converges_from_paper_geometry(process_pool: Executor) -> None:
+    fly = functools.partial(_ring_run, random_target=False, t_end=15.0)
+    ok = [_converged_within(e) for e in process_pool.map(fly, range(3000, 3100))]
     assert sum(ok) >= 95, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 15 s"
 
 
@@ -649,20 +664,21 @@ FAR_BAND = GuidanceConfig(strategy="band", speed=20.0, max_turn_rate=1.0, period
 
 
 @pytest.mark.slow
-def test_ring_init_converges_target_anywhere_50_200m() -> None:
+def test_ring_init_converges_target_anywhere_50_200m(process_pool: Executor) -> None:
     """Issue 3: ring init, target anywhere 50-200 m away, "the law flying on its estimate". The
     paper's one-step law never closes range (Corollary 1) and drifts away from a far target (59/100
     measured, final ranges 150-400 m), so the geometry, not the estimator, limits the error there.
     The project's law for this case is the range-band strategy (docs/band.md, issue 11): it flies the
     paper's law inside the band and closes range outside it, so this test flies `band`. The
     paper-geometry ring test above keeps the paper's law."""
-    ok = [_converged_within(_ring_run(4000 + i, True, 30.0, band=FAR_BAND)) for i in range(100)]
+    fly = functools.partial(_ring_run, random_target=True, t_end=30.0, band=FAR_BAND)
+    ok = [_converged_within(e) for e in process_pool.map(fly, range(4000, 4100))]
     assert sum(ok) >= 90, f"{sum(ok)}/100 runs below 2 m (held 1 s) within 30 s"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("strategy", "seed"), [("plan", 3), ("plan", 0), ("analytic", 3)])
-def test_ring_start_error_at_the_instant(strategy: str, seed: int) -> None:
+def test_ring_start_error_at_the_instant(strategy: str, seed: int, process_pool: Executor) -> None:
     """Issue 16 on config/scenarios/ring-start.yaml (no prior, slant ranges from 15 m), flown with
     the default (`plan`) and with the paper's law, 200 runs, the error at the instant: below 2 m at
     15 s in >= 98% of runs and at 30 s in >= 99%, and no run above 10 m at any step after 20 s.
@@ -676,7 +692,7 @@ def test_ring_start_error_at_the_instant(strategy: str, seed: int) -> None:
     from rangeloc_mav.resources import config_file
 
     sc = load_scenario(config_file("scenarios", "ring-start.yaml"))
-    r = run_monte_carlo(sc, strategy=strategy, runs=200, seed=seed)
+    r = run_monte_carlo(sc, strategy=strategy, runs=200, seed=seed, executor=process_pool)
     e15, e30 = r.error_m[:, r.index(15.0)], r.error_m[:, r.index(30.0)]
     late = np.nanmax(r.error_m[:, r.time_s > 20.0 + 1e-9], axis=1)
     print(f"{strategy} seed {seed}: < 2 m at 15 s {np.mean(e15 < 2):.1%}, at 30 s {np.mean(e30 < 2):.1%}, "

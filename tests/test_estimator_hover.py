@@ -12,6 +12,7 @@ drifted off under the gate and was restarted at 13.3 s, 40 m off, with the obser
 from __future__ import annotations
 
 import math
+from concurrent.futures import Executor
 from pathlib import Path
 
 import numpy as np
@@ -124,15 +125,13 @@ def test_bank_of_a_moving_observer_is_not_started_again() -> None:
 
 
 @pytest.mark.slow
-def test_hover_start_campaign_keeps_its_late_tail_small() -> None:
+def test_hover_start_campaign_keeps_its_late_tail_small(process_pool: Executor) -> None:
     """The packaged multicopter campaign held still for its first 10-16 s (`vehicle.hover`, the PX4
     wait on the ground and climb), `plan`, 100 geometries x 2 runs, seed 3 (not one of the seeds
     the rule was measured on). Measured on seeds 0-2, 400 runs each (docs/estimator.md "Hover
     starts"): within 3 m at 30 s 90-94% and 4-6 runs above 10 m after 30 s when the ring bank is
     started again, 84-86% and 26-33 runs when it was reopened. Here: 95% and 2 runs; reopened,
-    84.5% and 11. ~30 s on 2 cores."""
-    from concurrent.futures import ProcessPoolExecutor
-
+    84.5% and 11."""
     import yaml
 
     from rangeloc_mav.evaluation.campaign import campaign_from_mapping, run_campaign
@@ -141,8 +140,7 @@ def test_hover_start_campaign_keeps_its_late_tail_small() -> None:
     data = yaml.safe_load(config_file("campaigns", "multicopter.yaml").read_text())
     data["vehicle"]["hover"] = [10, 16]
     spec = campaign_from_mapping(data, name="multicopter-hover")
-    with ProcessPoolExecutor(2) as pool:
-        s = run_campaign(spec, ["plan"], geometries=100, runs=2, seed=3, executor=pool).summary("plan")
+    s = run_campaign(spec, ["plan"], geometries=100, runs=2, seed=3, executor=process_pool).summary("plan")
     print(f"hover start, seed 3: within 3 m at 20 / 30 s {s.within_at[20.0]:.0%} / {s.within_at[30.0]:.0%}, "
           f"runs above 10 m after 30 s {s.late_runs}")
     assert s.within_at[30.0] >= 0.89

@@ -65,15 +65,17 @@ def test_no_collision(analytic_mc) -> None:
 
 
 @pytest.fixture(scope="module")
-def analytic_mc100(paper):
-    # the README's comparison: 100 runs, seed 0 (about 6 s)
-    return run_monte_carlo(paper, "analytic", runs=100, seed=0)
+def analytic_mc100(paper, process_pool):
+    # the README's comparison: 100 runs, seed 0
+    return run_monte_carlo(paper, "analytic", runs=100, seed=0, executor=process_pool)
 
 
 GOAL_RATIO = 1.25  # the README's headline goal: analytic RMSE at 10 s <= 1.25 x PCRLB (100 runs, seed 0)
 
 
-def test_rmse_at_10s_meets_the_goal(analytic_mc100, paper, request: pytest.FixtureRequest) -> None:
+def test_rmse_at_10s_meets_the_goal(
+    analytic_mc100, paper, process_pool, request: pytest.FixtureRequest
+) -> None:
     """The README's goal, on the README's runs: analytic RMSE at 10 s <= 1.25 x PCRLB over 100 runs,
     seed 0 (`rangeloc-mav compare --runs 100 --seed 0` prints the same figure). 20 runs are not enough
     for it: on the 20 of the fixture above the ratio is about 1.3, seed-to-seed spread, not a defect.
@@ -89,7 +91,7 @@ def test_rmse_at_10s_meets_the_goal(analytic_mc100, paper, request: pytest.Fixtu
     assert 0.3 < bound < 0.8
     assert rmse >= 0.9 * bound  # a bound: an RMSE far below it means the bound is wrong
     assert rmse <= GOAL_RATIO * bound, f"RMSE {rmse:.3f} m > {GOAL_RATIO} x PCRLB {bound:.3f} m"
-    straight = run_monte_carlo(paper, "straight", runs=5, seed=0)
+    straight = run_monte_carlo(paper, "straight", runs=5, seed=0, executor=process_pool)
     assert straight.rmse_at(10.0) > GOAL_RATIO * bound  # the test can tell a bad strategy
     plain_est = {**paper.estimator, "second_order": False, "batch_window": 0.0}
     request.getfixturevalue("single_ekf_prior")  # from here on: the prior as one EKF
@@ -121,6 +123,19 @@ def test_monte_carlo_is_reproducible_and_runs_differ(paper) -> None:
     assert not np.allclose(a.error_m[0], a.error_m[1])  # each run has its own prior draw and noise
     single = run_closed_loop(paper, "analytic", seed=run_seed(7, 0))
     assert np.array_equal(single.error_m, a.error_m[0])  # run 0 of a Monte Carlo is a plain run
+
+
+def test_monte_carlo_on_an_executor_is_the_serial_one_to_the_bit(paper, process_pool) -> None:
+    """The tests fly their Monte Carlos on a process pool: it must change nothing but runtime_s."""
+    serial = run_monte_carlo(paper, "plan", runs=4, seed=5, keep_records=True)
+    pooled = run_monte_carlo(paper, "plan", runs=4, seed=5, keep_records=True, executor=process_pool)
+    for name in ("error_m", "rmse_m", "pcrlb_m", "pcrlb_model_m", "pcrlb_run0_m", "det_fim"):
+        assert np.array_equal(getattr(serial, name), getattr(pooled, name), equal_nan=True), name
+    assert (serial.min_range_m, serial.max_abs_turn_rate_rad_s, serial.reinitialisations) == (
+        pooled.min_range_m, pooled.max_abs_turn_rate_rad_s, pooled.reinitialisations)
+    assert serial.records is not None and pooled.records is not None
+    pairs = zip(serial.records, pooled.records, strict=True)
+    assert all(np.array_equal(s.turn_rate, p.turn_rate) for s, p in pairs)
 
 
 def test_prior_draw_matches_sigmas(paper) -> None:

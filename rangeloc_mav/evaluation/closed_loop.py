@@ -17,6 +17,7 @@ every strategy sees the same target, noise sequence and prior draw for the same 
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import math
 import time
 import typing
@@ -470,6 +471,7 @@ def run_monte_carlo(
     progress: ProgressFn | None = None,
     keep_records: bool = False,
     estimator: EstimatorConfig | None = None,
+    executor: cf.Executor | None = None,
 ) -> MonteCarloResult:
     """`runs` closed-loop runs of `strategy` (None: the scenario's, as in run_closed_loop) on
     `scenario`; see MonteCarloResult for the fields.
@@ -477,7 +479,10 @@ def run_monte_carlo(
     Run i's world is seeded with run_seed(seed, i). progress(done, runs) is called after each run.
     keep_records keeps every RunRecord (memory). `estimator` replaces the scenario's estimator
     section (to try a tuning; a prior without position is drawn per run as for the scenario).
-    Raises ConfigError (naming the key) for a bad estimator/guidance section or strategy.
+    `executor` (e.g. a ProcessPoolExecutor) flies the runs in its workers; the result is the same
+    to the bit as without one (each run is seeded by its index, and the runs are taken in order),
+    only runtime_s differs. Raises ConfigError (naming the key) for a bad estimator/guidance
+    section or strategy.
     """
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
@@ -490,11 +495,11 @@ def run_monte_carlo(
     run0: RunRecord | None = None
     pcrlb0 = np.empty(0)
     t0 = time.perf_counter()
-    for i in range(runs):
-        rec = run_closed_loop(scenario, strategy, run_seed(seed, i), estimator=estimator)
-        bound = pcrlb_m(rec)
+    tasks = [(scenario, strategy, run_seed(seed, i), estimator) for i in range(runs)]
+    flown = map(_fly_one, tasks) if executor is None else executor.map(_fly_one, tasks)
+    for i, (rec, bound, model) in enumerate(flown):
         bound_sq.append(bound**2)
-        model_sq.append(bound**2 if rec.bound_q == rec.q else pcrlb_m(rec, rec.q) ** 2)
+        model_sq.append(model**2)
         if i == 0:
             run0, pcrlb0 = rec, bound
         if keep_records:
@@ -518,6 +523,17 @@ def run_monte_carlo(
         runtime_s=runtime, run0=run0, reinitialisations=reinit,
         max_turn_rate_limit=gcfg.max_turn_rate, records=records if keep_records else None,
     )
+
+
+def _fly_one(
+    task: tuple[Scenario, str, int, EstimatorConfig | None],
+) -> tuple[RunRecord, np.ndarray, np.ndarray]:
+    """One Monte Carlo run and its PCRLB (on the run's bound q, and on its model's q): the unit of
+    work run_monte_carlo hands an executor."""
+    scenario, strategy, world_seed, estimator = task
+    rec = run_closed_loop(scenario, strategy, world_seed, estimator=estimator)
+    bound = pcrlb_m(rec)
+    return rec, bound, bound if rec.bound_q == rec.q else pcrlb_m(rec, rec.q)
 
 
 def _rmse(err: np.ndarray) -> np.ndarray:
