@@ -67,6 +67,13 @@ def worst_ratio(flown: dict[str, Flown], rows: slice) -> tuple[float, float, str
     return float(ratio[i]), flown["plan"].checkpoints[i], OTHERS[int(np.argmin(others[:, i]))]
 
 
+def worst_ratio_of(flown: dict[str, Flown], strategy: str, rows: slice) -> float:
+    """The rule turned on any one strategy: its worst RMSE ratio to the best of the other three."""
+    own = _rmse(flown[strategy].errors[rows])
+    rest = np.vstack([_rmse(flown[k].errors[rows]) for k in (*OTHERS, "plan") if k != strategy])
+    return float(np.max(own / rest.min(axis=0)))
+
+
 def window_ratio(flown: dict[str, Flown]) -> float:
     """RMS over time from 10 s of plan's RMSE, over the best of OTHERS' same figure."""
     def rms(k: str) -> float:
@@ -106,6 +113,25 @@ def main(argv: Sequence[str] | None = None) -> None:
         report[n] = {"worst_ratio": r, "at_s": t, "best_there": k, "block_worst_ratios": per,
                      "window_ratio": w, "checkpoints_s": list(f["plan"].checkpoints),
                      "rmse": {s: _rmse(f[s].errors).tolist() for s in f}}
+    # Could any one strategy meet the rule? Each against the best of the other three, on the same runs.
+    everyone = (*OTHERS, "plan")
+    print(f"\nthe rule turned on each strategy (its worst ratio to the best of the other three; "
+          f"blocks of {BLOCK} within {TOLERANCE:g})")
+    print(f"| scenario | {' | '.join(everyone)} |")
+    print("|---|" + "--:|" * len(everyone))
+    met = dict.fromkeys(everyone, 0)
+    for n in names:
+        cells, each = [], {}
+        for k in everyone:
+            whole = worst_ratio_of(by[n], k, slice(None))
+            per = [worst_ratio_of(by[n], k, b) for b in blocks]
+            ok = sum(x <= TOLERANCE for x in per)
+            met[k] += whole <= TOLERANCE
+            cells.append(f"{whole:.2f} ({ok} of {len(per)})")
+            each[k] = {"worst_ratio": whole, "block_worst_ratios": per}
+        report[n]["each_strategy"] = each
+        print(f"| {n} | {' | '.join(cells)} |")
+    print("scenarios met on all runs: " + ", ".join(f"{k} {met[k]} of {len(names)}" for k in everyone))
     if a.json is not None:
         a.json.write_text(json.dumps({"runs": a.runs, "seed": a.seed, "scenarios": report}, indent=1))
 
