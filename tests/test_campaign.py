@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any
 
@@ -166,11 +166,10 @@ def test_a_hover_is_drawn_last_and_holds_the_vehicle_still() -> None:
     assert np.allclose(np.hypot(*rec.observer_velocity[flying].T), 8.0, rtol=1e-6)
 
 
-def test_results_do_not_depend_on_the_executor() -> None:
+def test_results_do_not_depend_on_the_executor(process_pool: Executor) -> None:
     spec = campaign_from_mapping(dict(TINY))
     here = run_campaign(spec, seed=3)
-    with ProcessPoolExecutor(max_workers=2) as pool:
-        pooled = run_campaign(spec, seed=3, executor=pool)
+    pooled = run_campaign(spec, seed=3, executor=process_pool)
     for s in ("analytic", "band"):
         a, b = here.outcomes[s], pooled.outcomes[s]
         assert [(o.geometry, o.run, o.seed) for o in a] == [(o.geometry, o.run, o.seed) for o in b]
