@@ -42,3 +42,25 @@ def test_an_unwritable_place_is_logged_once_and_never_raises(tmp_path: Path,
         rec.sync(True)
         rec.sync(True)
     assert not rec.recorded and len(caplog.records) == 1 and "may auto-engage again" in caplog.text
+
+
+@pytest.mark.parametrize("tlog_dir", [None, "tlogs"])
+def test_an_auto_engage_service_with_no_place_for_the_record_warns_at_start(
+        tlog_dir: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    """The real Service: with no StateDirectory and no tlog_dir, a restart in the air would engage
+    again, and the user is told so once, at start; with a place for the record, nothing is said."""
+    from rangeloc_mav.config import AppConfig, from_mapping
+    from rangeloc_mav.service.app import Service
+
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
+    monkeypatch.chdir(tmp_path)
+    for policy in ("auto_engage", "wait_for_pilot"):
+        caplog.clear()
+        cfg = from_mapping(AppConfig, {"engagement": {"policy": policy}, "logging": {"tlog_dir": tlog_dir}})
+        with caplog.at_level(logging.WARNING, logger="rangeloc_mav"):
+            svc = Service(cfg, install_signals=False)
+        warned = [r for r in caplog.records if "no engaged-flight record" in r.getMessage()]
+        expected = policy == "auto_engage" and tlog_dir is None
+        assert len(warned) == (1 if expected else 0), (policy, tlog_dir, caplog.text)
+        assert (svc.flight_record.path is not None) == (policy == "auto_engage" and tlog_dir is not None)

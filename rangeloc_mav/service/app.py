@@ -38,7 +38,7 @@ from rangeloc_mav.mavlink.link import LinkStats, MavlinkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter
 from rangeloc_mav.mavlink.transport import LinkError
 from rangeloc_mav.pose_history import PoseHistory
-from rangeloc_mav.service.flight_record import FlightRecord, record_path
+from rangeloc_mav.service.flight_record import FlightRecord, open_record
 from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer
 from rangeloc_mav.service.supervisor import (
     STATE_CODES,
@@ -115,7 +115,7 @@ class Service:
         self.poses = PoseHistory()
         # auto_engage only: with wait_for_pilot the service never selects the mode, restarted or not
         auto = config.engagement.policy == "auto_engage"
-        self.flight_record = FlightRecord(record_path(config.logging.tlog_dir) if auto else None)
+        self.flight_record = open_record(config.logging.tlog_dir) if auto else FlightRecord(None)
         self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude, now=0.0,
                                      engaged_before=self.flight_record.recorded)
         self.filter = mm.MessageFilter(

@@ -10,7 +10,8 @@ record left by a flight the service never saw end (power cut in the air) only st
 for the next flight that is first heard armed: it fails on the safe side.
 
 Where: the systemd unit's StateDirectory ($STATE_DIRECTORY), else the tlog directory; with
-neither, no record (a restart then auto-engages as a first start would). Writing it never stops
+neither, no record (a restart then auto-engages as a first start would; `open_record` warns at
+start). Writing it never stops
 the service: an error is logged once and the record is tried again at the next change.
 """
 
@@ -34,6 +35,16 @@ def record_path(tlog_dir: str | None, environ: dict[str, str] | None = None) -> 
     if state:
         return Path(state) / FILE_NAME
     return Path(tlog_dir) / FILE_NAME if tlog_dir else None
+
+
+def open_record(tlog_dir: str | None, environ: dict[str, str] | None = None) -> FlightRecord:
+    """The record for an auto_engage service; with no place for it, say so once, at start."""
+    path = record_path(tlog_dir, environ)
+    if path is None:
+        log.warning("auto_engage with neither $STATE_DIRECTORY nor logging.tlog_dir: no engaged-flight "
+                    "record, so a service restarted in the air will auto-engage again "
+                    "(docs/service-behaviour.md)")
+    return FlightRecord(path)
 
 
 class FlightRecord:
