@@ -121,14 +121,14 @@ class Localiser:
         cfg = self.tracker.config
         return 0.0 if cfg.range_geometry == "horizontal" else -cfg.target_altitude - own.down
 
-    def _hypotheses(self, own: OwnState) -> Hypotheses | None:
+    def _hypotheses(self, own: OwnState, sigma: float) -> Hypotheses | None:
         """The ring bank's hypotheses relative to the observer (None once one filter runs)."""
         bank = self.tracker.bank
         if bank is None:
             return None
         x = bank.x
         rel = np.column_stack([own.position[0] - x[:, 0], own.position[1] - x[:, 1]])
-        return Hypotheses(rel, x[:, 2:4].copy(), bank.weights)
+        return Hypotheses(rel, x[:, 2:4].copy(), bank.weights, self._height(own), sigma)
 
     def reset(self) -> None:
         self.tracker.reset()
@@ -181,11 +181,8 @@ class Localiser:
             speed=self.guidance.speed,
             dt=dt,
             max_turn_rate=self.guidance.max_turn_rate,
-            hypotheses=self._hypotheses(own) if self._wants_hypotheses else None,
+            hypotheses=self._hypotheses(own, sigma) if self._wants_hypotheses else None,
             planned_turn_rate=ahead.rate if self._is_due(ahead, last, measurement.time_s) else None,
-            covariance=est.covariance,
-            height=self._height(own),
-            range_sigma=sigma,
         )
         decision = self.strategy(problem)
         heading = wrap_angle(decision.heading)

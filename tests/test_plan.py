@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -14,14 +13,7 @@ from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
 from rangeloc_mav.guidance.band import BandStrategy
 from rangeloc_mav.guidance.law import HeadingDecision, wrap_angle
-from rangeloc_mav.guidance.plan import (
-    ORBIT_SPEED_RATIO,
-    ORBIT_SPEED_RATIO_EXIT,
-    SAMPLES,
-    TRACK_HORIZON_S,
-    TURN_RATES,
-    PlanStrategy,
-)
+from rangeloc_mav.guidance.plan import ORBIT_SPEED_RATIO, ORBIT_SPEED_RATIO_EXIT, PlanStrategy
 from rangeloc_mav.guidance.strategies import (
     GuidanceProblem,
     HeadingStrategy,
@@ -79,17 +71,16 @@ def test_resolved_outside_the_band_it_is_band() -> None:
 
 
 def _fly(strategy: HeadingStrategy, target_velocity: tuple[float, float], seconds: float = 40.0,
-         dt: float = 0.1, covariance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, list[str]]:
+         dt: float = 0.1) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Kinematic loop on the true target (no estimator): the observer 25 m north of a target at
-    `target_velocity`, heading east at 8 m/s, turn rate <= 0.5 rad/s, the estimate's `covariance`
-    held fixed. Ranges, the line of sight's bearing (unwrapped) and the families, per step."""
+    `target_velocity`, heading east at 8 m/s, turn rate <= 0.5 rad/s. Ranges, the line of sight's
+    bearing (unwrapped) and the families, per step."""
     obs, tgt, heading = np.array([25.0, 0.0]), np.zeros(2), math.pi / 2
     vt = np.array(target_velocity)
     ranges, bearings, families = [], [], []
     for _ in range(round(seconds / dt)):
         rel = obs - tgt
-        d = strategy(GuidanceProblem((float(rel[0]), float(rel[1])), tuple(vt * dt), heading, 8.0, dt, 0.5,
-                                     covariance=covariance))
+        d = strategy(GuidanceProblem((float(rel[0]), float(rel[1])), tuple(vt * dt), heading, 8.0, dt, 0.5))
         heading = d.heading
         obs = obs + 8.0 * dt * np.array([math.cos(heading), math.sin(heading)])
         tgt = tgt + vt * dt
@@ -128,10 +119,10 @@ def test_the_circle_keeps_the_way_the_vehicle_is_turning() -> None:
         assert d.heading == pytest.approx(prev)
 
 
-def test_a_target_faster_than_half_the_vehicle_is_not_circled() -> None:
-    """The speed gate's hysteresis: at 0.6 V inside the band, with no covariance to plan on, the
-    decision is band's (the paper's law); at 0.4 V it circles; once circling it keeps circling up to
-    ORBIT_SPEED_RATIO_EXIT, and a fresh strategy at that speed does not."""
+def test_a_target_faster_than_half_the_vehicle_gets_the_law_not_the_circle() -> None:
+    """(T3) and the speed gate's hysteresis: at 0.6 V inside the band the decision is band's (the
+    paper's law); at 0.4 V it circles; once circling it keeps circling up to ORBIT_SPEED_RATIO_EXIT,
+    and a fresh strategy at that speed takes the law."""
     rel = (-30.0, -10.0)
 
     def decide(plan: PlanStrategy, ratio: float) -> HeadingDecision:
@@ -149,63 +140,6 @@ def test_a_target_faster_than_half_the_vehicle_is_not_circled() -> None:
     # and in a loop: against a target at 4 m/s (0.5 V) the law lets the range swing across the band
     r, _, fams = _fly(PlanStrategy(CFG), (4.0, 0.0))
     assert "orbit" not in fams and np.ptp(r[150:]) > 20.0
-
-
-COV = np.diag([4.0, 9.0, 0.5, 0.8])  # m^2, m^2/s^2: an estimate a few metres off, as when tracking
-
-
-def _logdet_by_steps(p: GuidanceProblem, rate: float, horizon_s: float, substeps: int = 100) -> float:
-    """(T3)'s score for one turn rate, from its definition and by small steps (not plan.py's closed-form
-    arcs nor its arrays): fly the turn, move the target, add each sample's H^T H / sigma^2 for the
-    ranges it stands for, log det; -inf for a primitive that comes inside the band (CFG's 15 m,
-    horizontal), ends beyond it (40 m) or passes within 5 m (slant) of the estimate."""
-    info = np.linalg.inv(p.covariance)
-    obs, tgt = np.zeros(2), -np.array(p.rel_pos)  # the observer at the origin
-    v_tgt = np.array(p.target_step) / p.dt
-    heading, t, step = p.prev_heading, 0.0, horizon_s / SAMPLES / substeps
-    for _ in range(SAMPLES):
-        for _ in range(substeps):  # midpoint rule along the turn
-            mid = heading + 0.5 * rate * step
-            obs = obs + p.speed * step * np.array([math.cos(mid), math.sin(mid)])
-            heading += rate * step
-            tgt = tgt + v_tgt * step
-            t += step
-        d = obs - tgt
-        slant = math.sqrt(d @ d + p.height**2)
-        if slant < 5.0 or math.hypot(*d) < CFG.standoff_min:
-            return -math.inf
-        g = -d / slant
-        h_row = np.concatenate([g, g * t])
-        info = info + (horizon_s / SAMPLES / p.dt) / p.range_sigma**2 * np.outer(h_row, h_row)
-    end = math.hypot(*(obs - tgt))
-    return float(np.linalg.slogdet(info)[1]) if end <= CFG.range_max else -math.inf
-
-
-def test_a_fast_target_inside_the_band_is_tracked_on_the_information_the_ranges_will_bring() -> None:
-    """(T3): 6 m/s (0.75 V) inside the band, with a covariance. The turn rate flown is the one whose
-    primitive scores the largest log det of the information, each candidate scored here by small
-    steps from the definition; within the turn limit. Without a covariance it is the law."""
-    rel = (-30.0, -10.0)
-    p = GuidanceProblem(rel, (0.0, 0.6), 0.3, 8.0, 0.1, 0.5, covariance=COV, height=15.0, range_sigma=1.0)
-    d = PlanStrategy(CFG)(p)
-    assert d.family == "track"
-    rate = wrap_angle(d.heading - p.prev_heading) / p.dt
-    rates = np.linspace(-0.5, 0.5, TURN_RATES)
-    assert np.min(np.abs(rates - rate)) < 1e-9  # one of the primitives, so within the limit
-    scores = [_logdet_by_steps(p, w, TRACK_HORIZON_S) for w in rates]
-    assert rates[int(np.argmax(scores))] == pytest.approx(rate)
-    assert sum(np.isfinite(scores)) >= 3  # a choice among several, not the only one left
-    no_cov = dataclasses.replace(p, covariance=None)
-    assert PlanStrategy(CFG)(no_cov) == BandStrategy(CFG)(no_cov)
-
-
-def test_the_fast_target_tracker_keeps_the_band_and_its_clearance() -> None:
-    """(T3) in a loop against a 6 m/s target (0.75 V): it plans on the information, the range stays
-    in the band (15-40 m, band's close and open modes at its edges) and never comes near the clearance."""
-    r, _, fams = _fly(PlanStrategy(CFG), (6.0, 0.0), seconds=60.0, covariance=COV)
-    assert fams.count("track") > 0.9 * len(fams)
-    assert set(fams) <= {"track", "band_close", "band_open", "tangent", "orthogonal", "arc_end", "previous"}
-    assert r.min() > 15.0 and r.max() < 40.0, (r.min(), r.max())  # band's own law: 15.2-49.7 m here
 
 
 def test_closed_loop_ring_start_plans_then_tracks_within_the_turn_limit() -> None:
@@ -234,8 +168,8 @@ def test_a_far_arc_of_hypotheses_is_closed_on_not_flown_along() -> None:
     towards them (east: a positive turn rate in NED), at the limit."""
     bearings = np.radians(np.linspace(30.0, 150.0, 9))  # from north, east = 90
     rel = -100.0 * np.column_stack([np.cos(bearings), np.sin(bearings)])  # observer - hypothesis
-    hyp = Hypotheses(rel, np.zeros((9, 2)), np.full(9, 1 / 9))
-    d = PlanStrategy(CFG)(dataclasses.replace(_problem(hyp), height=20.0))
+    hyp = Hypotheses(rel, np.zeros((9, 2)), np.full(9, 1 / 9), height=20.0)
+    d = PlanStrategy(CFG)(_problem(hyp))
     assert d.family == "plan"
     assert wrap_angle(d.heading) == pytest.approx(0.5 * 0.1)  # the hardest right turn, towards them
 

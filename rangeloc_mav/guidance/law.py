@@ -33,8 +33,7 @@ _DEGENERATE_STEP = 1e-6
 
 # the tlog codes a family as its index here (RL_CMD `family`): append, never reorder
 Family = Literal[
-    "tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open", "plan", "orbit", "pso",
-    "track",
+    "tangent", "orthogonal", "arc_end", "previous", "band_close", "band_open", "plan", "orbit", "pso"
 ]
 
 

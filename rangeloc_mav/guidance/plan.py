@@ -35,19 +35,7 @@ falls below SPREAD_HANDOVER_M (or there is no bank: a one-EKF prior start, a col
          ground velocity v_t + a u(c) of speed V:
              a = -(v_t . u) + sqrt((v_t . u)^2 - |v_t|^2 + V^2)
          side is the tangent nearer the heading flown on entering, held while inside (no turn-around);
-    (T3) inside, against a faster target: the primitive (P1), held for TRACK_HORIZON_S, whose
-         predicted ranges bring the most information about the estimate, the D-optimal one:
-             J = P^-1 + sum_k H_k^T H_k / sigma^2   (the EKF's update in information form)
-             H_k = -[u_k^T, tau_k u_k^T] (r_h / r),  u_k the horizontal unit vector target ->
-             observer at sample k of the primitive, the target moving at its estimated velocity
-         (the slant range's gradient with respect to the target's state now, one row per range
-         the horizon's samples stand for), score log det J; primitives that come inside the band
-         (standoff_min), end the horizon beyond it (range_max) or pass within `clearance_m` of the
-         estimate are excluded; with none left, or no covariance, the paper's law (band's inside mode).
-Why (T3): the circle needs a target well below the vehicle's speed, and the law is greedy: on
-fast-target.yaml (a 12 m/s target, a 20 m/s vehicle, 500 runs, seed 1) the information-planned
-primitive took the RMSE at 10 / 15 / 20 / 30 s from 0.76 / 0.51 / 0.42 / 0.43 m (the law) to 0.63 /
-0.50 / 0.40 / 0.36 m (docs/guidance.md "Tracking a fast target on the information it brings").
+    (T3) inside, against a faster target: the paper's law (band's inside mode).
 Why (T2): the law inside the band is greedy. It turns the line of sight fastest now and lets the
 range grow (Corollary 1) until band closes again, flying nearly along the line of sight, which
 turns it little; the circle turns it at a steady V/R. On the shipped scenarios (100 runs) `plan`'s
@@ -98,12 +86,6 @@ CLEARANCE_WEIGHT = 1e-3
 # as or better than band's (docs/guidance.md "The tracking circle")
 ORBIT_SPEED_RATIO = 0.5
 ORBIT_SPEED_RATIO_EXIT = 0.55
-# (T3)'s horizon. Worst checkpoint from 10 s against the best of analytic, band and orbit, 500 runs
-# of fast-target seed 1 (primitives ending inside the band excluded, not yet those passing inside
-# it): 2 s 2.2x (the law's greedy turns), 3 s 1.18x, 4 s 1.06x, 5 s 1.03x, 7 s 1.04x. At 5 s some
-# primitives dipped inside the band on the way: slow-observer-fleeing (200 runs, seed 0) 1.08x; with
-# those excluded too (the rule below) 0.81x, fast-target 1.04x (seed 1) and 1.005x (seed 0)
-TRACK_HORIZON_S = 5.0
 
 
 class PlanStrategy:
@@ -150,13 +132,7 @@ class PlanStrategy:
         self._slow_target = ratio < (ORBIT_SPEED_RATIO_EXIT if self._slow_target else ORBIT_SPEED_RATIO)
         if mode != "inside" or not self._slow_target:
             self.orbit_side = 0
-            rate = self._informative_turn_rate(p) if mode == "inside" else None  # (T3)
-            if rate is None:
-                return self.band.heading(p, mode)  # (T1), (T3) with nothing to plan on
-            heading = wrap_angle(p.prev_heading + rate * p.dt)
-            j = information_gain(heading, p.rel_pos, p.target_step, p.speed, p.dt)
-            limited = abs(rate) >= p.max_turn_rate - 1e-12 and p.max_turn_rate > 0
-            return HeadingDecision(heading, j, "track", limited)
+            return self.band.heading(p, mode)  # (T1), (T3)
         if self.orbit_side == 0:  # (T2) entered: the tangent nearer the heading flown
             cw = abs(wrap_angle(orbit_course(p.rel_pos, self.orbit_radius, 1) - p.prev_heading))
             ccw = abs(wrap_angle(orbit_course(p.rel_pos, self.orbit_radius, -1) - p.prev_heading))
@@ -182,16 +158,26 @@ class PlanStrategy:
         hyp = p.hypotheses
         assert hyp is not None
         w = hyp.weights / hyp.weights.sum()
-        rates, tau, dn, de = _primitives(p, HORIZON_S)  # (P1)
+        rates = np.linspace(-p.max_turn_rate, p.max_turn_rate, TURN_RATES)  # (P1)
+        tau = np.arange(1, SAMPLES + 1) * (HORIZON_S / SAMPLES)  # (S,)
+        # heading along each primitive, integrated exactly for a constant turn rate
+        h0 = p.prev_heading
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wr = rates[:, None]
+            straight = np.abs(wr) < 1e-9
+            dn = np.where(straight, p.speed * tau * math.cos(h0),
+                          p.speed / wr * (np.sin(h0 + wr * tau) - math.sin(h0)))
+            de = np.where(straight, p.speed * tau * math.sin(h0),
+                          p.speed / wr * (math.cos(h0) - np.cos(h0 + wr * tau)))
         # (P2) relative position of the observer to hypothesis i at each sample: (R, N, S)
         rn = hyp.rel_pos[None, :, 0, None] + dn[:, None, :] - hyp.velocity[None, :, 0, None] * tau
         re = hyp.rel_pos[None, :, 1, None] + de[:, None, :] - hyp.velocity[None, :, 1, None] * tau
-        r = np.sqrt(rn * rn + re * re + p.height * p.height)
+        r = np.sqrt(rn * rn + re * re + hyp.height * hyp.height)
         mean = np.einsum("n,rns->rs", w, r)
         var = np.einsum("n,rns->rs", w, (r - mean[:, None, :]) ** 2)
-        s2 = p.range_sigma**2
+        s2 = hyp.range_sigma**2
         score = (var / (var + s2)).sum(axis=1)  # (P3)
-        r_now = float(w @ np.sqrt((hyp.rel_pos**2).sum(axis=1) + p.height * p.height))
+        r_now = float(w @ np.sqrt((hyp.rel_pos**2).sum(axis=1) + hyp.height * hyp.height))
         if r_now > self.band.range_max and p.speed > 0:  # (P5)
             score = score + CLOSING_WEIGHT * (r_now - mean[:, -1]) / (p.speed * HORIZON_S)
         live = w >= CLEARANCE_WEIGHT
@@ -200,48 +186,6 @@ class PlanStrategy:
             if not too_close.all():
                 score = np.where(too_close, -np.inf, score)
         return float(rates[int(np.argmax(score))])
-
-    def _informative_turn_rate(self, p: GuidanceProblem) -> float | None:
-        """(T3): the turn rate of the D-optimal primitive, or None (no covariance, none allowed)."""
-        if p.covariance is None or p.dt <= 0:
-            return None
-        try:
-            info = np.linalg.inv(p.covariance)  # P^-1
-        except np.linalg.LinAlgError:
-            return None
-        rates, tau, dn, de = _primitives(p, TRACK_HORIZON_S)
-        vn, ve = p.target_step[0] / p.dt, p.target_step[1] / p.dt
-        rn = p.rel_pos[0] + dn - vn * tau  # observer - target at each sample: (R, S)
-        re = p.rel_pos[1] + de - ve * tau
-        r = np.sqrt(rn * rn + re * re + p.height * p.height)
-        gn, ge = -rn / r, -re / r  # d r / d target position
-        jac = np.stack([gn, ge, gn * tau, ge * tau], axis=-1)  # (R, S, 4): H_k
-        per_sample = (TRACK_HORIZON_S / SAMPLES) / p.dt  # ranges one sample stands for
-        fim = info + (per_sample / p.range_sigma**2) * np.einsum("rsi,rsj->rij", jac, jac)
-        sign, logdet = np.linalg.slogdet(fim)
-        r_h = np.hypot(rn, re)  # band's edges are horizontal
-        allowed = ((sign > 0) & (r_h[:, -1] <= self.band.range_max)
-                   & (r_h.min(axis=1) >= self.band.standoff_min) & (r >= self.clearance_m).all(axis=1))
-        if not allowed.any():
-            return None
-        return float(rates[int(np.argmax(np.where(allowed, logdet, -np.inf)))])
-
-
-def _primitives(p: GuidanceProblem, horizon_s: float) -> tuple[np.ndarray, ...]:
-    """(P1): the TURN_RATES constant turn rates (R,), the SAMPLES sample times (S,) over
-    `horizon_s`, and the observer's displacement north and east at each (R, S), integrated exactly
-    for a constant turn rate at speed V."""
-    rates = np.linspace(-p.max_turn_rate, p.max_turn_rate, TURN_RATES)
-    tau = np.arange(1, SAMPLES + 1) * (horizon_s / SAMPLES)
-    h0 = p.prev_heading
-    with np.errstate(divide="ignore", invalid="ignore"):
-        wr = rates[:, None]
-        straight = np.abs(wr) < 1e-9
-        dn = np.where(straight, p.speed * tau * math.cos(h0),
-                      p.speed / wr * (np.sin(h0 + wr * tau) - math.sin(h0)))
-        de = np.where(straight, p.speed * tau * math.sin(h0),
-                      p.speed / wr * (math.cos(h0) - np.cos(h0 + wr * tau)))
-    return rates, tau, dn, de
 
 
 def make_plan(config: GuidanceConfig, clearance_m: float = 5.0) -> PlanStrategy:

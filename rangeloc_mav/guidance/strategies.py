@@ -21,21 +21,21 @@ from rangeloc_mav.guidance.law import Family, HeadingDecision, decide_heading, i
 @dataclass(frozen=True, slots=True, eq=False)
 class Hypotheses:
     """The estimator's hypotheses while the start is still a bank (for `plan`): rel_pos (N, 2) =
-    observer - hypothesis (m), velocity (N, 2) m/s, weights (N,) summing to 1."""
+    observer - hypothesis (m), velocity (N, 2) m/s, weights (N,) summing to 1, height the observer's
+    height above the target (m, 0 in the plane), range_sigma the range noise (m)."""
 
     rel_pos: np.ndarray
     velocity: np.ndarray
     weights: np.ndarray
+    height: float = 0.0
+    range_sigma: float = 1.0
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(frozen=True, slots=True)
 class GuidanceProblem:
     """The one-step problem: rel_pos = observer - target estimate (m, NED), target_step = v_t*dt;
     `hypotheses` while the estimator still holds several (None otherwise); `planned_turn_rate` the
-    turn rate a planning strategy chose for this step ahead of it (its `plan_ahead`), if any.
-    For strategies that plan on what the ranges will tell (`plan`): `covariance` the estimate's 4x4
-    covariance of [north, east, v_north, v_east] (m, m/s; None without one), `height` the observer's
-    height above the target (m, 0 in the plane), `range_sigma` the range noise (m)."""
+    turn rate a planning strategy chose for this step ahead of it (its `plan_ahead`), if any."""
 
     rel_pos: tuple[float, float]
     target_step: tuple[float, float]
@@ -45,9 +45,6 @@ class GuidanceProblem:
     max_turn_rate: float
     hypotheses: Hypotheses | None = None
     planned_turn_rate: float | None = None
-    covariance: np.ndarray | None = None
-    height: float = 0.0
-    range_sigma: float = 1.0
 
 
 HeadingStrategy = Callable[[GuidanceProblem], HeadingDecision]
