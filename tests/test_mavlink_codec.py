@@ -12,7 +12,14 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.mavlink import messages as m
-from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec, SigningKeyError, load_signing_key
+from rangeloc_mav.mavlink.codec import (
+    SAMPLE_BYTES,
+    LinkSigning,
+    MavCodec,
+    SigningKeyError,
+    describe_sample,
+    load_signing_key,
+)
 
 
 def autopilot_heartbeat() -> object:
@@ -74,6 +81,25 @@ def test_malformed_frames_counted_exactly() -> None:
         "bad_prefix": 1,
     }
     assert rx.stats.messages == 2
+    # the first input dropped for each reason is kept (its start), not the later ones
+    assert rx.stats.first_bad["bad_crc"] == bytes(bad_crc)[:SAMPLE_BYTES]
+    assert rx.stats.first_bad["truncated"] == good[:-5][:SAMPLE_BYTES]
+    assert rx.stats.first_bad["bad_prefix"] == (b"\x01\x02\x03" + good)[:SAMPLE_BYTES]
+    assert set(rx.stats.first_bad) == set(rx.stats.bad)
+    assert rx.stats.as_dict()["first_bad"]["bad_prefix"].startswith("010203fd")
+
+
+def test_a_dropped_input_is_described_as_text_when_it_reads_as_text() -> None:
+    """What an autopilot's console prints on a MAVLink port reads as text in the log; a binary
+    frame shows as hex only."""
+    text = b"Init ArduCopter\n"
+    assert describe_sample(text) == f"{text.hex(' ')} ('Init ArduCopter\\n')"
+    assert describe_sample(b"\xfd\x09\x00\x00\x07") == "fd 09 00 00 07"
+    assert describe_sample(b"") == ""
+    tx, rx = MavCodec(1, 1), MavCodec(1, 191)
+    ds = mavlink2.MAVLink_distance_sensor_message(1, 20, 20000, 5000, 3, 7, 0, 0)
+    assert rx.feed(b"Init ArduCopter V4.8.0\n") == [] and rx.feed(tx.encode(ds)) != []
+    assert rx.stats.first_bad == {"bad_prefix": b"Init ArduCopter V4.8.0\n"}
 
 
 def test_datagram_state_does_not_leak_into_the_next() -> None:

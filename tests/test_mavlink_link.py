@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import socket
 import time
@@ -180,7 +181,8 @@ def test_udpin_relock_only_after_silence() -> None:
     run(main())
 
 
-def test_range_link_without_autopilot_heartbeat_locks_on_first_valid_sender() -> None:
+def test_range_link_without_autopilot_heartbeat_locks_on_first_valid_sender(
+        caplog: pytest.LogCaptureFixture) -> None:
     async def main() -> None:
         got: list[Any] = []
         link = MavlinkLink(
@@ -202,12 +204,19 @@ def test_range_link_without_autopilot_heartbeat_locks_on_first_valid_sender() ->
             await until(lambda: link.stats.stray == 1)
             assert link.peer == radio.getsockname() and len(got) == 1
             assert link.stats.bad["bad_prefix"] == 1
+            radio.sendto(b"more garbage", link.local_address)
+            await until(lambda: link.stats.bad["bad_prefix"] == 2)
+            # said once, with what it was; every drop counted, the first one's start in the summary
+            said = [r.getMessage() for r in caplog.records if "dropped input" in r.getMessage()]
+            assert len(said) == 1 and "bad_prefix" in said[0] and "'garbage'" in said[0], said
+            assert link.stats.as_dict()["first_bad"] == {"bad_prefix": b"garbage".hex()}
         finally:
             link.close()
             radio.close()
             stray.close()
 
-    run(main())
+    with caplog.at_level(logging.WARNING, logger="rangeloc_mav"):
+        run(main())
 
 
 def test_udpin_port_in_use_is_a_one_line_error() -> None:

@@ -89,19 +89,36 @@ def load_signing_key(path: str | os.PathLike[str]) -> bytes:
     )
 
 
+# how much of the first input dropped for each reason is kept, to show what it was
+SAMPLE_BYTES = 32
+
+
 @dataclass
 class CodecStats:
-    """datagrams/bytes: what decode/feed were given; messages: decoded and accepted; bad: by reason."""
+    """datagrams/bytes: what decode/feed were given; messages: decoded and accepted; bad: by reason;
+    first_bad: for each reason, the first SAMPLE_BYTES of the first datagram (or stream chunk) in
+    which something was dropped for it (what a link's log and summary show)."""
 
     datagrams: int = 0
     bytes: int = 0
     messages: int = 0
     sent: int = 0
     bad: Counter[str] = field(default_factory=Counter)
+    first_bad: dict[str, bytes] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {"datagrams": self.datagrams, "bytes": self.bytes, "messages": self.messages,
-                "sent": self.sent, "bad": dict(self.bad)}
+                "sent": self.sent, "bad": dict(self.bad),
+                "first_bad": {k: v.hex() for k, v in self.first_bad.items()}}
+
+
+def describe_sample(sample: bytes) -> str:
+    """A dropped input's start for a log line: its hex, and its text when it reads as text (an
+    autopilot's console output on a MAVLink port, a stray protocol)."""
+    text = sample.decode("ascii", errors="replace")
+    readable = sum(ch.isprintable() or ch in "\r\n\t" for ch in text)
+    shown = f"{sample.hex(' ')}"
+    return f"{shown} ({text!r})" if sample and readable >= 0.8 * len(text) else shown
 
 
 class MavCodec:
@@ -155,9 +172,12 @@ class MavCodec:
         """All valid messages in one datagram; nothing carries over to the next datagram."""
         self.stats.datagrams += 1
         self.stats.bytes += len(datagram)
+        dropped = self.stats.bad.total()
         out, used = self._parse(datagram)
         if used < len(datagram):
             self.stats.bad["truncated"] += 1
+        if self.stats.bad.total() != dropped:
+            self._keep_sample(datagram)
         return out
 
     def feed(self, chunk: bytes) -> list[Any]:
@@ -165,9 +185,18 @@ class MavCodec:
         self.stats.datagrams += 1
         self.stats.bytes += len(chunk)
         self._stream += chunk
+        dropped = self.stats.bad.total()
         out, used = self._parse(self._stream)
+        if self.stats.bad.total() != dropped:
+            self._keep_sample(chunk)
         del self._stream[:used]
         return out
+
+    def _keep_sample(self, data: bytes | bytearray) -> None:
+        first = self.stats.first_bad
+        for reason, count in self.stats.bad.items():
+            if count and reason not in first:
+                first[reason] = bytes(data[:SAMPLE_BYTES])
 
     def reset_stream(self) -> None:
         """Forget a partial frame (after a reconnect)."""

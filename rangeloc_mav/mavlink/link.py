@@ -48,7 +48,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from rangeloc_mav.mavlink.codec import MavCodec
+from rangeloc_mav.mavlink.codec import MavCodec, describe_sample
 from rangeloc_mav.mavlink.tlog import LINK_SENT, TlogWriter
 from rangeloc_mav.mavlink.transport import LinkUrl, Transport, UdpTransport, make_transport, parse_url
 
@@ -191,10 +191,12 @@ class LinkStats:
     priority_dropped: int = 0  # priority datagrams dropped at the inbox's hard limit
     inbox_peak: int = 0  # most datagrams seen waiting by a drain
     bad: dict[str, int] = field(default_factory=dict)  # the codec's dropped frames by reason
+    first_bad: dict[str, bytes] = field(default_factory=dict)  # the codec's: how each reason's first began
 
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         d["bad"] = dict(self.bad)
+        d["first_bad"] = {k: v.hex() for k, v in self.first_bad.items()}
         return d
 
 
@@ -222,7 +224,8 @@ class MavlinkLink:
         self.expect_system = expect_system
         self.name = name
         self.relock_after_s = relock_after_s
-        self._stats = LinkStats(bad=codec.stats.bad)
+        self._stats = LinkStats(bad=codec.stats.bad, first_bad=codec.stats.first_bad)
+        self._drops_logged = 0  # reasons in codec.stats.first_bad already logged
         self.last_heartbeat_time: float | None = None  # monotonic, autopilot heartbeat
         self.last_receive_time: float | None = None  # monotonic, any valid message from the peer
         self._peer_time: float = 0.0
@@ -364,6 +367,14 @@ class MavlinkLink:
             if len(inbox) and self._drain_handle is None and self._rx_loop is not None:
                 self._drain_handle = self._rx_loop.call_soon(self._drain)
 
+    def _log_new_drops(self) -> None:
+        """Once per drop reason, what the first dropped input looked like (the counts are in the stats)."""
+        first = self.codec.stats.first_bad
+        for reason in list(first)[self._drops_logged:]:
+            log.warning("%s link: dropped input (%s; every drop is counted in the link's stats), the first "
+                        "began: %s", self.name, reason, describe_sample(first[reason]))
+        self._drops_logged = len(first)
+
     def _on_data(self, data: bytes, addr: Any) -> None:
         """One datagram (or stream chunk) from the inbox: peer lock, decode, tlog, dispatch."""
         tr = self._transport
@@ -371,6 +382,8 @@ class MavlinkLink:
             self._stats.stray += 1
             return
         msgs = self.codec.feed(data) if tr.stream else self.codec.decode(data)
+        if len(self.codec.stats.first_bad) != self._drops_logged:
+            self._log_new_drops()
         if self._locks_peer and addr != tr.peer:
             if not self._locking(msgs):
                 self._stats.before_lock += 1
