@@ -84,9 +84,28 @@ def test_malformed_frames_counted_exactly() -> None:
     # the first input dropped for each reason is kept (its start), not the later ones
     assert rx.stats.first_bad["bad_crc"] == bytes(bad_crc)[:SAMPLE_BYTES]
     assert rx.stats.first_bad["truncated"] == good[:-5][:SAMPLE_BYTES]
-    assert rx.stats.first_bad["bad_prefix"] == (b"\x01\x02\x03" + good)[:SAMPLE_BYTES]
+    assert rx.stats.first_bad["bad_prefix"] == b"\x01\x02\x03"  # the junk run itself
+    assert rx.stats.first_bad["unknown_id"] == bytes(unknown)[:SAMPLE_BYTES]
     assert set(rx.stats.first_bad) == set(rx.stats.bad)
-    assert rx.stats.as_dict()["first_bad"]["bad_prefix"].startswith("010203fd")
+    assert rx.stats.as_dict()["first_bad"]["bad_prefix"] == "010203"
+
+
+def test_the_sample_is_what_was_dropped_not_what_came_with_it() -> None:
+    """Junk after good frames, a frame whose bad CRC shows only in the next stream chunk, and a
+    partial frame forgotten at a reconnect: each reason keeps the bytes it dropped."""
+    tx, rx = MavCodec(1, 1), MavCodec(1, 191)
+    ds = mavlink2.MAVLink_distance_sensor_message(1, 20, 20000, 5000, 3, 7, 0, 0)
+    good = tx.encode(ds)
+    assert len(rx.decode(good * 2 + b"JUNKJUNK")) == 2
+    assert rx.stats.first_bad == {"bad_prefix": b"JUNKJUNK"}
+    broken = bytearray(tx.encode(ds))
+    broken[-1] ^= 0xFF  # CRC
+    assert rx.feed(bytes(broken[:10])) == [] and rx.feed(bytes(broken[10:]) + good) != []
+    assert rx.stats.first_bad["bad_crc"] == bytes(broken)[:SAMPLE_BYTES]
+    assert rx.feed(good[:7]) == []
+    rx.reset_stream()
+    assert rx.stats.first_bad["truncated"] == good[:7]
+    assert rx.stats.bad == {"bad_prefix": 1, "bad_crc": 1, "truncated": 1}
 
 
 def test_a_dropped_input_is_described_as_text_when_it_reads_as_text() -> None:
@@ -95,6 +114,7 @@ def test_a_dropped_input_is_described_as_text_when_it_reads_as_text() -> None:
     text = b"Init ArduCopter\n"
     assert describe_sample(text) == f"{text.hex(' ')} ('Init ArduCopter\\n')"
     assert describe_sample(b"\xfd\x09\x00\x00\x07") == "fd 09 00 00 07"
+    assert describe_sample(bytes(range(0x80, 0x90))) == bytes(range(0x80, 0x90)).hex(" ")  # not text
     assert describe_sample(b"") == ""
     tx, rx = MavCodec(1, 1), MavCodec(1, 191)
     ds = mavlink2.MAVLink_distance_sensor_message(1, 20, 20000, 5000, 3, 7, 0, 0)

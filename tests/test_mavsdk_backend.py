@@ -242,3 +242,13 @@ def test_link_drop_is_survived_and_reported(tmp_path: Path) -> None:
     setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert max(setpoints) <= drop_t + 1.5  # resuming is a decision: nothing after the stop
     assert summary(r)["handler_errors"] == 0
+
+
+def test_the_mavsdk_links_summary_shows_what_its_codec_dropped() -> None:
+    """The MAVSDK link's stats share the codec's drop counts and first samples, as the pymavlink
+    link's do (the service's summary and docs/real-firmware.md read them for either backend)."""
+    codec = MavCodec(1, 191)
+    link = MavsdkLink("udpin:127.0.0.1:0", codec, lambda *_: None)
+    assert codec.decode(b"junk") == []
+    summary = link.stats.as_dict()
+    assert summary["bad"] == {"bad_prefix": 1} and summary["first_bad"] == {"bad_prefix": b"junk".hex()}

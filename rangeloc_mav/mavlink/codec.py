@@ -96,8 +96,8 @@ SAMPLE_BYTES = 32
 @dataclass
 class CodecStats:
     """datagrams/bytes: what decode/feed were given; messages: decoded and accepted; bad: by reason;
-    first_bad: for each reason, the first SAMPLE_BYTES of the first datagram (or stream chunk) in
-    which something was dropped for it (what a link's log and summary show)."""
+    first_bad: for each reason, the first SAMPLE_BYTES of the first input dropped for it (the junk
+    run, the frame, the cut-off tail), what a link's log and summary show."""
 
     datagrams: int = 0
     bytes: int = 0
@@ -115,10 +115,11 @@ class CodecStats:
 def describe_sample(sample: bytes) -> str:
     """A dropped input's start for a log line: its hex, and its text when it reads as text (an
     autopilot's console output on a MAVLink port, a stray protocol)."""
-    text = sample.decode("ascii", errors="replace")
-    readable = sum(ch.isprintable() or ch in "\r\n\t" for ch in text)
-    shown = f"{sample.hex(' ')}"
-    return f"{shown} ({text!r})" if sample and readable >= 0.8 * len(text) else shown
+    shown = sample.hex(" ")
+    readable = sum(32 <= b < 127 or b in (9, 10, 13) for b in sample)
+    if not sample or readable < 0.8 * len(sample):
+        return shown
+    return f"{shown} ({sample.decode('ascii', errors='replace')!r})"
 
 
 class MavCodec:
@@ -172,12 +173,9 @@ class MavCodec:
         """All valid messages in one datagram; nothing carries over to the next datagram."""
         self.stats.datagrams += 1
         self.stats.bytes += len(datagram)
-        dropped = self.stats.bad.total()
         out, used = self._parse(datagram)
         if used < len(datagram):
-            self.stats.bad["truncated"] += 1
-        if self.stats.bad.total() != dropped:
-            self._keep_sample(datagram)
+            self._drop("truncated", datagram[used:])
         return out
 
     def feed(self, chunk: bytes) -> list[Any]:
@@ -185,29 +183,25 @@ class MavCodec:
         self.stats.datagrams += 1
         self.stats.bytes += len(chunk)
         self._stream += chunk
-        dropped = self.stats.bad.total()
         out, used = self._parse(self._stream)
-        if self.stats.bad.total() != dropped:
-            self._keep_sample(chunk)
         del self._stream[:used]
         return out
-
-    def _keep_sample(self, data: bytes | bytearray) -> None:
-        first = self.stats.first_bad
-        for reason, count in self.stats.bad.items():
-            if count and reason not in first:
-                first[reason] = bytes(data[:SAMPLE_BYTES])
 
     def reset_stream(self) -> None:
         """Forget a partial frame (after a reconnect)."""
         if self._stream:
-            self.stats.bad["truncated"] += 1
+            self._drop("truncated", self._stream)
         self._stream.clear()
+
+    def _drop(self, reason: str, data: bytes | bytearray) -> None:
+        """Count a drop; keep the start of the first one for each reason."""
+        self.stats.bad[reason] += 1
+        if reason not in self.stats.first_bad:
+            self.stats.first_bad[reason] = bytes(data[:SAMPLE_BYTES])
 
     def _parse(self, buf: bytes | bytearray) -> tuple[list[Any], int]:
         """Decode the complete frames in buf; return them and how many bytes were consumed."""
         out: list[Any] = []
-        bad = self.stats.bad
         n = len(buf)
         i = 0
         while i < n:
@@ -215,7 +209,7 @@ class MavCodec:
             if magic != _V2 and magic != _V1:
                 j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
                 j = min(j for j in (j2, j1, n) if j >= 0)
-                bad["bad_prefix"] += 1  # one per run of junk, not per byte
+                self._drop("bad_prefix", buf[i : min(j, i + SAMPLE_BYTES)])  # one per run of junk
                 i = j
                 continue
             if n - i < 3:
@@ -224,7 +218,7 @@ class MavCodec:
             if magic == _V2:
                 flags = buf[i + 2]
                 if flags & ~_SIGNED:
-                    bad["bad_incompat_flags"] += 1
+                    self._drop("bad_incompat_flags", buf[i : i + SAMPLE_BYTES])
                     i += 1
                     continue
                 flen = 12 + plen + (_SIG_LEN if flags & _SIGNED else 0)
@@ -240,28 +234,27 @@ class MavCodec:
         return out, i
 
     def _frame(self, frame: bytearray) -> Any | None:
-        bad = self.stats.bad
         plen = frame[1]
         msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16) if frame[0] == _V2 else frame[5]
         cls = mavlink2.mavlink_map.get(msgid)
         if cls is None:
-            bad["unknown_id"] += 1  # no CRC extra: cannot even tell it from noise
+            self._drop("unknown_id", frame)  # no CRC extra: cannot even tell it from noise
             return None
         if plen > cls.unpacker.size:  # shorter is legal (MAVLink 2 trims trailing zeros), longer is not
-            bad["bad_length"] += 1
+            self._drop("bad_length", frame)
             return None
         try:
             msg = self._rx.decode(frame)
         except mavlink2.MAVError as exc:
-            bad["bad_crc" if "CRC" in exc.message else "decode_error"] += 1
+            self._drop("bad_crc" if "CRC" in exc.message else "decode_error", frame)
             return None
         except Exception:  # hostile input must never take the link down
-            bad["decode_error"] += 1
+            self._drop("decode_error", frame)
             return None
         if self._key is not None:
             reason = self._check_signature(frame, msg)
             if reason is not None:
-                bad[reason] += 1
+                self._drop(reason, frame)
                 return None
         return msg
 

@@ -120,7 +120,7 @@ class MavsdkLink(MavlinkLink):
         # link_options: MavlinkLink's own (relock_after_s, inbox bounds), passed through unchanged
         super().__init__(url, codec, self._tap, tlog, link_number, expect_system, name, **link_options)
         self._service_on_message = on_message
-        self._stats: MavsdkLinkStats = MavsdkLinkStats(bad=codec.stats.bad)
+        self._stats: MavsdkLinkStats = MavsdkLinkStats(bad=codec.stats.bad, first_bad=codec.stats.first_bad)
         self.streaming = streaming
         self.setpoint_timeout_s = setpoint_timeout_s
         self._sdk: Mavsdk | None = None
