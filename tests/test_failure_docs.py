@@ -1,5 +1,5 @@
-"""The README's failure-behaviour tables name real tests, and docs/failure-behaviour.md says for each
-one what broken input or mutant it rejects (or that none was run)."""
+"""docs/failure-behaviour.md's tables of faults name real tests, and its "Each row's test can fail"
+says for each one what broken input or mutant it rejects (or that none was run)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,12 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-README = (ROOT / "README.md").read_text()
 DOC = (ROOT / "docs" / "failure-behaviour.md").read_text()
 
 
 def _section(title: str) -> str:
-    m = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## )", README, re.S | re.M)
-    assert m, f"README has no '## {title}' section"
+    m = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## )", DOC, re.S | re.M)
+    assert m, f"docs/failure-behaviour.md has no '## {title}' section"
     return m.group(1)
 
 
@@ -28,13 +27,14 @@ def _named_tests(text: str) -> set[str]:
     return names
 
 
-def test_every_failure_row_names_a_defined_test_listed_in_the_doc() -> None:
-    named = _named_tests(_section("Failure behaviour"))
+def test_every_failure_row_names_a_defined_test_with_its_mutant_listed() -> None:
+    named = _named_tests(_section("What the service does"))
     assert len(named) >= 20, named
     defined = {m for f in (ROOT / "tests").glob("test_*.py")
                for m in re.findall(r"^(?:async )?def (test_\w+)", f.read_text(), re.M)}
     assert named <= defined, sorted(named - defined)
-    assert {n for n in named if n not in DOC} == set(), "docs/failure-behaviour.md does not list them"
+    mutants = _section("Each row's test can fail")
+    assert {n for n in named if n not in mutants} == set(), "no mutant listed for them"
 
 
 def test_the_check_can_fail() -> None:
