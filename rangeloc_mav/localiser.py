@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rangeloc_mav.config import EstimatorConfig, GuidanceConfig
+from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, SafetyConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.estimation.model_set import TargetModelSet
 from rangeloc_mav.estimation.tracker import TrackerUpdate
@@ -99,13 +99,13 @@ class Localiser:
         guidance: GuidanceConfig,
         strategy: HeadingStrategy | None = None,
         rng: np.random.Generator | None = None,
-        min_standoff: float = 5.0,
+        min_standoff: float = SafetyConfig.min_standoff,
     ) -> None:
         """`min_standoff`: safety.min_standoff, m, the clearance rule's 3-D distance."""
         self.guidance = guidance
         self.tracker = TargetModelSet(estimator)
         self.clearance = RangeClearance(min_standoff)
-        self.strategy = strategy if strategy is not None else make_strategy(guidance, rng)
+        self.strategy = strategy if strategy is not None else make_strategy(guidance, rng, min_standoff)
         self.last_command: Command | None = None
         # only `plan` reads the ring bank's hypotheses: the others do not pay for building them
         self._wants_hypotheses = guidance.strategy == "plan"

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 from rangeloc_sim.scenario import load_scenario
 
-from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig
+from rangeloc_mav.config import EstimatorConfig, GuidanceConfig, InitConfig, SafetyConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.evaluation.closed_loop import run_closed_loop, run_seed
 from rangeloc_mav.guidance.band import BandStrategy
@@ -19,6 +20,7 @@ from rangeloc_mav.guidance.strategies import (
     HeadingStrategy,
     Hypotheses,
     make_orbit,
+    make_strategy,
     orbit_course,
 )
 from rangeloc_mav.localiser import Localiser, OwnState
@@ -56,6 +58,28 @@ def test_clearance_excludes_the_primitive_that_flies_into_a_hypothesis() -> None
         pos = pos + 0.8 * np.array([math.cos(h), math.sin(h)])
         closest = min(closest, float(np.hypot(*(pos - np.array([20.0, 0.0])))))
     assert closest >= 5.0, closest
+
+
+def test_the_clearance_is_safety_min_standoff() -> None:
+    """The hypotheses' clearance (P4) is the configured safety.min_standoff, in the service's
+    Localiser and in the offline loop, not a default of its own (it was 5 m whatever was set)."""
+    loc = Localiser(EstimatorConfig(), CFG, min_standoff=12.0)
+    assert isinstance(loc.strategy, PlanStrategy) and loc.strategy.clearance_m == 12.0
+    assert make_strategy(CFG, None, 7.5).clearance_m == 7.5  # type: ignore[attr-defined]
+    assert Localiser(EstimatorConfig(), CFG).strategy.clearance_m == SafetyConfig().min_standoff  # type: ignore[attr-defined]
+
+
+def test_no_turn_limit_gives_a_finite_heading() -> None:
+    """max_turn_rate = inf (the law's 'no limit', which the configuration accepts): the primitives
+    span +-pi/dt and the chosen heading is finite (it was NaN: linspace over +-inf)."""
+    hyp = Hypotheses(np.array([[-30.0, -25.0], [-30.0, 25.0]]), np.zeros((2, 2)), np.array([0.5, 0.5]))
+    p = GuidanceProblem((-30.0, -25.0), (0.0, 0.0), 0.0, 8.0, 0.1, math.inf, hyp)
+    plan = PlanStrategy(dataclasses.replace(CFG, max_turn_rate=math.inf))
+    d = plan(p)
+    assert d.family == "plan" and math.isfinite(d.heading) and math.isfinite(d.gain), d
+    assert d.heading != 0.0  # it turns: straight on keeps the mirror pair's ranges equal
+    ahead = plan.plan_ahead(p)
+    assert ahead is not None and math.isfinite(ahead) and abs(ahead) <= math.pi / 0.1 + 1e-9
 
 
 def test_resolved_outside_the_band_it_is_band() -> None:

@@ -228,7 +228,7 @@ def run_closed_loop(
         ecfg = estimator
     gcfg = guidance_config(scenario, strategy)
     # after the prior draw: the PSO's particles come from the same per-run stream
-    strat = make_strategy(gcfg, world.rng)
+    strat = make_strategy(gcfg, world.rng, min_standoff)
     problems: list[tuple[GuidanceProblem, HeadingDecision]] = []
     if record_problems:
         strat = _Recording(strat, problems)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rangeloc_mav.config import SafetyConfig
 from rangeloc_mav.guidance.clearance import RangeClearance
 
 START_M = 14.0  # m between the target and the hovering observer at the start
@@ -31,7 +32,7 @@ class WalkIn:
 
 
 def fly_walk_in(speed: float, lag_s: float, approach: float = 0.0, seconds: float = 8.0,
-                min_standoff: float = 5.0) -> WalkIn:
+                min_standoff: float = SafetyConfig.min_standoff) -> WalkIn:
     """The target walks at `speed` m/s from bearing `approach` (rad from north; 0: from the south,
     so the rule's no-information flee, north, is right; pi: it is straight at the target); the
     observer's velocity follows the rule's command with time constant `lag_s` (0: at once)."""

@@ -6,7 +6,8 @@ strategy plans over the turn-rate limited motion instead (receding horizon, cf. 
 IEEE TAC 2010, mutual information over a particle set; here the mixture's spread of predicted
 ranges, its first-order stand-in):
 
-    (P1) primitives: TURN_RATES constant turn rates in [-w_max, w_max], held for HORIZON_S
+    (P1) primitives: TURN_RATES constant turn rates in [-w_max, w_max], held for HORIZON_S (with
+         no turn limit, w_max = inf, in [-pi/dt, pi/dt]: any heading within one step)
     (P2) each hypothesis i moves at its own velocity; the observer along the primitive at speed V:
          r_i(t) = sqrt(|p_obs(t) - p_i(t)|^2 + h^2)      (the slant range, h the height above it)
     (P3) score = sum over the horizon's samples of Var_w(r_i(t)) / (Var_w(r_i(t)) + sigma^2)
@@ -20,8 +21,9 @@ ranges, its first-order stand-in):
          CLOSING_WEIGHT x (mean range now - mean range at the horizon's end) / (V x HORIZON_S):
          far away, every primitive separates a wide ring about equally, and (P3) alone flies the
          one that separates best while the range grows. Slant, as (P2)'s ranges are (band's
-         edges are horizontal): at 30 m up it starts closing 26 m further in, a height above
-         `range_max` keeps it on while planning; both only while planning, never once it is band
+         edges are horizontal): at 30 m up it closes down to 26 m horizontal, 14 m inside band's
+         40 m edge, and a height above `range_max` keeps it on while planning; both only while
+         planning, never once it is band
 and commands the first step of the best primitive. Once one hypothesis holds DOMINANT_WEIGHT of
 the mixture, or the hypotheses' weighted spread of positions,
     spread = sqrt(sum_i w_i |p_i - p_mean|^2),
@@ -53,7 +55,7 @@ import math
 
 import numpy as np
 
-from rangeloc_mav.config import GuidanceConfig
+from rangeloc_mav.config import GuidanceConfig, SafetyConfig
 from rangeloc_mav.guidance.band import BandStrategy
 from rangeloc_mav.guidance.law import HeadingDecision, information_gain, wrap_angle
 from rangeloc_mav.guidance.strategies import GuidanceProblem, Hypotheses, orbit_course, turn_limited
@@ -91,7 +93,7 @@ ORBIT_SPEED_RATIO_EXIT = 0.55
 class PlanStrategy:
     """The `plan` strategy: a stateful HeadingStrategy (band's modes, the circle's direction)."""
 
-    def __init__(self, config: GuidanceConfig, clearance_m: float = 5.0) -> None:
+    def __init__(self, config: GuidanceConfig, clearance_m: float = SafetyConfig.min_standoff) -> None:
         self.band = BandStrategy(config)
         self.clearance_m = clearance_m
         inner, outer = config.standoff_min + config.band_hysteresis, config.range_max - config.band_hysteresis
@@ -158,7 +160,9 @@ class PlanStrategy:
         hyp = p.hypotheses
         assert hyp is not None
         w = hyp.weights / hyp.weights.sum()
-        rates = np.linspace(-p.max_turn_rate, p.max_turn_rate, TURN_RATES)  # (P1)
+        # (P1); with no turn limit (inf) the primitives span what one step can turn, +-pi / dt
+        top = min(p.max_turn_rate, math.pi / p.dt) if p.dt > 0 else p.max_turn_rate
+        rates = np.linspace(-top, top, TURN_RATES)
         tau = np.arange(1, SAMPLES + 1) * (HORIZON_S / SAMPLES)  # (S,)
         # heading along each primitive, integrated exactly for a constant turn rate
         h0 = p.prev_heading
@@ -188,5 +192,5 @@ class PlanStrategy:
         return float(rates[int(np.argmax(score))])
 
 
-def make_plan(config: GuidanceConfig, clearance_m: float = 5.0) -> PlanStrategy:
+def make_plan(config: GuidanceConfig, clearance_m: float = SafetyConfig.min_standoff) -> PlanStrategy:
     return PlanStrategy(config, clearance_m)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rangeloc_mav.config import GuidanceConfig
+from rangeloc_mav.config import GuidanceConfig, SafetyConfig
 from rangeloc_mav.guidance.law import Family, HeadingDecision, decide_heading, information_gain, wrap_angle
 
 
@@ -111,8 +111,10 @@ def make_pso(rng: np.random.Generator) -> HeadingStrategy:
     return pso
 
 
-def make_strategy(config: GuidanceConfig, rng: np.random.Generator | None = None) -> HeadingStrategy:
-    """The strategy named in the configuration."""
+def make_strategy(config: GuidanceConfig, rng: np.random.Generator | None = None,
+                  min_standoff: float = SafetyConfig.min_standoff) -> HeadingStrategy:
+    """The strategy named in the configuration; `min_standoff` (safety.min_standoff, m, 3-D) is
+    the clearance `plan` keeps from every hypothesis it may still be near."""
     if config.strategy == "analytic":
         return analytic
     if config.strategy == "straight":
@@ -128,5 +130,5 @@ def make_strategy(config: GuidanceConfig, rng: np.random.Generator | None = None
     if config.strategy == "plan":
         from rangeloc_mav.guidance.plan import make_plan
 
-        return make_plan(config)
+        return make_plan(config, min_standoff)
     raise ValueError(f"unknown strategy {config.strategy!r}")
