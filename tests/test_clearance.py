@@ -322,3 +322,14 @@ def test_a_target_walking_through_a_stopped_plan_run_is_fled() -> None:
     scenario = geometry_scenario(spec, draw_geometry(spec, 3, 88))
     rec = run_closed_loop(scenario, "plan", world_seed(3, 88, 2))
     assert float(np.min(rec.true_range_m)) >= 5.0
+
+
+def test_the_agreement_test_reads_the_median_not_the_clipped_distance() -> None:
+    """measured_distance is the median less 2 sigma, at least 0; the median itself is kept for the
+    estimate's agreement test (it was rebuilt as measured + 2 sigma, 2 m for a 1.2 m median)."""
+    rule = RangeClearance(5.0)
+    for k in range(5):
+        rule.observe(0.1 * k, 1.2)
+    assert rule.median_range() == pytest.approx(1.2)
+    assert rule.measured_distance(1.0) == 0.0 and rule.measured_distance(0.1) == pytest.approx(1.0)
+    assert RangeClearance(5.0).median_range() == math.inf

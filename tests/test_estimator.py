@@ -748,11 +748,11 @@ def test_a_bank_is_never_converged_only_the_filter_it_collapses_to() -> None:
     assert turned and all(turned[-10:])  # collapsed, and the single filter is converged
 
 
-@pytest.mark.parametrize("sigma_v", [1.0, VELOCITY_SPLIT_SIGMA, 5.0, 10.0, 20.0])
+@pytest.mark.parametrize("sigma_v", [0.0, 1.0, VELOCITY_SPLIT_SIGMA, 5.0, 10.0, 20.0])
 def test_velocity_split_is_a_gaussian_sum_of_the_prior(sigma_v: float) -> None:
     """(S1)-(S2): symmetric means spaced 2 s, weights summing to 1, the sum's variance within 25% of
     the prior's (the tails beyond 2 sigma are cut); a prior no wider than VELOCITY_SPLIT_SIGMA is one
-    component, unchanged."""
+    component, unchanged (a known velocity, sigma 0, too: it divided by zero)."""
     c, s, logw = velocity_split(sigma_v)
     w = np.exp(logw)
     assert w.sum() == pytest.approx(1.0) and np.allclose(c, -c[::-1]) and np.allclose(w, w[::-1])
@@ -761,6 +761,16 @@ def test_velocity_split_is_a_gaussian_sum_of_the_prior(sigma_v: float) -> None:
         return
     assert s == VELOCITY_SPLIT_SIGMA and np.allclose(np.diff(c), 2.0 * s)
     assert 0.75 * sigma_v**2 <= s * s + float(w @ c**2) <= sigma_v**2
+
+
+def test_a_hypothesis_on_the_observer_does_not_vouch_for_a_range() -> None:
+    """A ring hypothesis exactly at the observer (range model undefined there) does not pass an
+    outlier through the bank's gate: the gate is the other hypotheses' (it read NIS 0 there, so any
+    range was accepted), as a single RangeEKF gates it."""
+    bank = RingBank(EstimatorConfig(range_geometry="horizontal"), 50.0, 1.0, 0.0, (0.0, 0.0, 0.0))
+    bank.x[0, :2] = (3.0, 4.0)  # one hypothesis on the observer below
+    accepted, best_nis, _ = bank.process(500.0, 1.0, (3.0, 4.0, 0.0), 0.1, gate=15.0)
+    assert not accepted and best_nis > 15.0, best_nis
 
 
 def test_ring_bank_collapses_only_once_it_is_converged() -> None:

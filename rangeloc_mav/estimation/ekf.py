@@ -142,8 +142,8 @@ class RangeEKF:
         x, p = self.kf.x, self.kf.P
         dn, de = x[0] - observer[0], x[1] - observer[1]
         h = slant_range(dn, de, observer[2])  # (5)
-        if h < 1e-9:  # on top of the target hypothesis: H undefined; make the range useless
-            return z - h, math.inf, 0.0
+        if h < 1e-9:  # on top of the target hypothesis: H undefined; the range is gated, as in update
+            return z - h, math.inf, math.inf
         y, s, _, _ = self._linearised(z, sigma * sigma, dn, de, observer[2], h, p)
         return y, s, y * y / s  # (8)
 

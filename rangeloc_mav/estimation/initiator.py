@@ -100,7 +100,7 @@ def velocity_split(
     """
     s = min(sigma_v, sigma_c)
     spread = math.sqrt(max(sigma_v * sigma_v - s * s, 0.0))
-    m = math.floor(spread / s + 1e-9)  # |2 s j| <= 2 spread
+    m = math.floor(spread / s + 1e-9) if s > 0 else 0  # |2 s j| <= 2 spread
     if m == 0:
         return np.zeros(1), sigma_v, np.zeros(1)
     c = 2.0 * s * np.arange(-m, m + 1, dtype=float)
@@ -510,8 +510,8 @@ class RingBank:
         self.time_s = float(time_s)
         lin = self._linearised(z, sigma, observer)
         h, nis = lin[0], lin[5]
-        if (h < 1e-9).any():  # RangeEKF.innovation: on top of the hypothesis, S = inf, NIS 0
-            nis = np.where(h < 1e-9, 0.0, nis)
+        if (h < 1e-9).any():  # on top of a hypothesis H is undefined: it cannot vouch for the range
+            nis = np.where(h < 1e-9, math.inf, nis)  # (the gate is the others'), as _update's NIS
         best_nis = float(np.nanmin(nis)) if np.isfinite(nis).any() else math.inf
         with np.errstate(divide="ignore", invalid="ignore"):
             term = self.logw - 0.5 * (np.minimum(nis, gate) + _LN_2PI + np.log(lin[3]))  # (12)

@@ -10,7 +10,7 @@ campaign and the service fly the same thing. Two distances bound the distance to
 The smaller of the two sets how fast the observer may close along the estimate's direction
 (limit_standoff: (distance - standoff) / horizon, never across the circle). And since the estimate's
 direction can be wrong (a ring start, a wrong collapse), the measured range also checks the result:
-inside the slow-down zone, if the ranges of the last RATE_WINDOW_S close faster than allowed, the
+inside the slow-down zone, if the ranges of the last RATE_WINDOWS_S close faster than allowed, the
 whole velocity is scaled down by the ratio (the range rate is linear in the observer's velocity),
 to a stop at the standoff, whatever the estimate says.
 
@@ -21,6 +21,9 @@ it. Closing faster than while still means the direction has a part toward the ta
 (FLEE_TURNS), and the estimate's direction is distrusted. It ends FLEE_CLEAR_M beyond where it
 began (and beyond the standoff), or after FLEE_MAX_S, when the rule judges afresh; a flee that
 ended clear is where the next one goes.
+
+In `RangeClearance.apply` the rules are numbered as in docs/guidance.md "The clearance rule": (1)
+distance, (2) direction, (3) the ranges themselves, (4) a still observer flees.
 """
 
 from __future__ import annotations
@@ -146,12 +149,15 @@ class RangeClearance:
         while self._ranges and self._ranges[0][0] < time_s - RATE_WINDOWS_S[-1]:
             self._ranges.popleft()
 
-    def measured_distance(self, sigma: float) -> float:
-        """The median of the last ranges less CLEARANCE_SIGMAS sigmas (inf with no range)."""
+    def median_range(self) -> float:
+        """The median of the last MEDIAN_SAMPLES ranges (inf with no range)."""
         if not self._ranges:
             return math.inf
-        last = [p[1] for p in list(self._ranges)[-MEDIAN_SAMPLES:]]
-        return max(float(np.median(last)) - CLEARANCE_SIGMAS * sigma, 0.0)
+        return float(np.median([p[1] for p in list(self._ranges)[-MEDIAN_SAMPLES:]]))
+
+    def measured_distance(self, sigma: float) -> float:
+        """The median of the last ranges less CLEARANCE_SIGMAS sigmas, at least 0 (inf with no range)."""
+        return max(self.median_range() - CLEARANCE_SIGMAS * sigma, 0.0)
 
     def closing_rate(
         self, sigma: float, since: float = -math.inf
@@ -201,30 +207,30 @@ class RangeClearance:
         dh = math.hypot(dn, de)
         now = self._ranges[-1][0] if self._ranges else -math.inf
         flee = self._fleeing(now, measured, sigma, own_velocity)
-        if flee is not None:  # (d) a flee in progress goes on, judged by its own ranges
+        if flee is not None:  # (4) a flee in progress goes on, judged by its own ranges
             return Clearance((flee[0] * command_speed, flee[1] * command_speed), "measured range")
         # The estimate gives a direction while it agrees with the measured range, is sharp enough
         # (2 sigma of position within FLEE_MAX_THETA of bearing) and was not lately contradicted.
-        median = measured + CLEARANCE_SIGMAS * sigma
+        median = self.median_range()  # not measured + 2 sigma: that is clipped at 0
         agrees = abs(median - math.hypot(dh, height)) <= CONSISTENT_SIGMAS * math.hypot(sigma, position_sigma)
         known = (dh > 0.0 and math.isfinite(dh) and agrees
                  and CLEARANCE_SIGMAS * position_sigma < FLEE_MAX_THETA * dh)
         trusted = known and now >= self._distrust_until
         # a still observer that the target closes on flees along any direction known to 1 sigma
         rough = agrees and dh > 0.0 and position_sigma < FLEE_MAX_THETA * dh and now >= self._distrust_until
-        # (a) and (b) act on the velocity relative to the target when the direction is trusted
+        # (1) and (2) act on the velocity relative to the target when the direction is trusted
         # (the observer backs away from a target walking at it), on its own velocity otherwise: a
         # target velocity from a fresh or wrong estimate would be followed into the target.
         vt = target_velocity if trusted and all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
         v = (velocity[0] - vt[0], velocity[1] - vt[1])
         limited = None
         d = math.sqrt(max(measured * measured - height * height, 0.0))  # horizontal, measured
-        if trusted:  # (a) no inward speed along the estimate's direction beyond the allowed
+        if trusted:  # (1) no inward speed along the estimate's direction beyond the allowed
             v, bound = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height,
                                       distance=measured)
             d = min(d, dh)
             limited = ("estimate" if d == dh else "measured range") if bound else None
-        # (b) the direction is only known to within theta (not at all if not trusted): bound the
+        # (2) the direction is only known to within theta (not at all if not trusted): bound the
         #     closing speed over every direction within theta and scale the velocity down to it
         allowed = max(0.0, d - standoff_h) / self.horizon_s  # horizontal closing speed, m/s
         speed = math.hypot(*v)
@@ -236,7 +242,7 @@ class RangeClearance:
                 k = allowed / closing
                 v, limited = (v[0] * k, v[1] * k), "estimate" if trusted and d == dh else "measured range"
         v = (v[0] + vt[0], v[1] + vt[1])
-        # (c) the ranges themselves close faster than allowed. If the estimate foresaw it (our mean
+        # (3) the ranges themselves close faster than allowed. If the estimate foresaw it (our mean
         #     velocity over the fit's window toward it, plus its speed, up to TARGET_SPEED_MARGIN),
         #     fly straight away from it (moving inward, stop first: a multicopter stops in a step,
         #     a turn at speed is an arc). If not, its direction is wrong: stop, and distrust it.
