@@ -43,14 +43,13 @@ def _coerce(value: Any, tp: Any, key: str, expert: bool = False) -> Any:
     if origin is typing.Union or origin is types.UnionType:
         if value is None and type(None) in args:
             return None
-        errors = []
         for arg in args:
             if arg is type(None):
                 continue
             try:
                 return _coerce(value, arg, key, expert)
-            except ConfigError as exc:
-                errors.append(str(exc))
+            except ConfigError:
+                pass  # try the next; none fits: the error below names them all
         raise ConfigError(key, f"expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
     if origin is Literal:
         if value not in args:
@@ -194,7 +193,7 @@ class InitConfig:
     velocity_sigma: float = 2.0  # m/s, 1-sigma per axis
     ring_hypotheses: int = 24  # angles around the first range ring (each x the velocity split)
     ring_prune_weight: float = 1e-4  # hypotheses below this normalised weight are dropped
-    ring_collapse_weight: float = 0.99  # one hypothesis above this weight becomes the filter
+    ring_collapse_weight: float = 0.99  # weight near the best hypothesis to collapse (and path, sigma rules)
     ring_velocity_sigma: float = 10.0  # m/s, 1-sigma per axis of the unknown velocity at a ring start (split)
     ring_spacing_sigma: float = 0.5  # tangential 1-sigma of a hypothesis, as a fraction of the arc spacing
     ring_min_path_deviation: float = 3.0  # m, RMS off-line distance of the observer path before collapse
@@ -294,7 +293,7 @@ class GuidanceConfig:
     strategy: StrategyName = "plan"  # plan: docs/guidance.md; analytic: the paper's law; band: docs/band.md
     speed: float = 8.0  # m/s, commanded ground speed (the law wants V_max, Lemma 2)
     max_turn_rate: float = 0.5  # rad/s
-    period: float = 0.1  # s, nominal guidance period: target_step = v_target * period
+    period: float = 0.1  # s, nominal guidance period: target_step = v_target * min(range interval, period)
     orbit_radius: float = 30.0  # m, strategy orbit, and the circle plan tracks on inside the band
     standoff_min: float = 15.0  # m, band strategy: inner edge of the range band
     range_max: float = 40.0  # m, band strategy: outer edge of the range band

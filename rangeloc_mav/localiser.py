@@ -1,9 +1,9 @@
 """The one localisation step that the offline simulator and the live service both run.
 
-Per accepted range: estimator predict/update (TargetModelSet), then the heading strategy on the
-updated estimate, then a velocity + yaw command with the clearance rule applied (every strategy's:
-guidance/clearance.py). Pure and synchronous: time comes in with the
-data (the sender's clock), the caller supplies the observer state at the measurement's time.
+Per range (accepted or rejected): estimator predict/update (TargetModelSet), then the heading
+strategy on the estimate, then a velocity + yaw command with the clearance rule applied (every
+strategy's: guidance/clearance.py). Pure and synchronous: time comes in with the data (the
+sender's clock), the caller supplies the observer state at the measurement's time.
 """
 
 from __future__ import annotations
@@ -55,10 +55,6 @@ class Command:
     velocity: tuple[float, float]
     decision: HeadingDecision
     limited: str | None = None
-
-    @property
-    def yaw(self) -> float:
-        return self.heading
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,8 +227,9 @@ class Localiser:
         v_obs = np.array(command.velocity)
         v_tgt = np.array(flown.target_velocity)
         hyp = p.hypotheses
-        if hyp is not None:  # rel_pos = observer - hypothesis, each moving at its own velocity
-            hyp = dataclasses.replace(hyp, rel_pos=hyp.rel_pos + (v_obs - hyp.velocity) * h)
+        assert hyp is not None  # returned above otherwise
+        # rel_pos = observer - hypothesis, each moving at its own velocity
+        hyp = dataclasses.replace(hyp, rel_pos=hyp.rel_pos + (v_obs - hyp.velocity) * h)
         rel = np.array(p.rel_pos) + (v_obs - v_tgt) * h
         dt = min(h, self.guidance.period)  # as step() will take it
         nxt = dataclasses.replace(

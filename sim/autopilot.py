@@ -3,7 +3,7 @@
 No I/O and no clocks: every call takes the vehicle time `t`. The MAVLink server turns messages
 into these calls and the results into COMMAND_ACK / STATUSTEXT; `control(t, observer)` gives the
 command the kinematic vehicle flies in the current mode. The behaviour follows what was measured on
-the real autopilots (design/MAVLINK.md):
+the real autopilots (docs/sitl.md):
 - PX4: OFFBOARD is refused (TEMPORARILY_REJECTED) unless a setpoint arrived within COM_OF_LOSS_T; when
   setpoints stop for COM_OF_LOSS_T it holds (AUTO_LOITER) but keeps OFFBOARD as the intended mode and
   returns to it by itself when setpoints resume, unless another mode was selected meanwhile.

@@ -31,7 +31,7 @@ PX4_FORCE_DISARM = 21196.0  # param2 magic of MAV_CMD_COMPONENT_ARM_DISARM
 M = mavlink  # short alias for the enums
 
 # PX4's offboard-API link streams these unasked (rates in Hz of vehicle time; from the fixture
-# recording of a real PX4 SITL and design/MAVLINK.md).
+# recording of a real PX4 SITL and docs/sitl.md).
 PX4_DEFAULT_RATES: dict[int, float] = {
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,

@@ -433,7 +433,8 @@ def test_dropped_family_beats_eqs_25_26_near_target() -> None:
 
 
 def test_arcsin_out_of_range_still_optimal() -> None:
-    """|rbar| < V Ts: Eqs. 25-26 have no real solution (ALGORITHM.md point 2); the law still answers."""
+    """|rbar| < V Ts: Eqs. 25-26 have no real solution (docs/guidance.md, "No real arcsin"); the law
+    still answers."""
     rel, tstep, s = (0.5, 0.2), (0.1, 0.0), 2.0
     with pytest.raises(ValueError):
         paper_eqs_25_26(rel, tstep, s)  # math domain error

@@ -25,6 +25,14 @@ Equations (numbered for the comments below; CWNA model, Bar-Shalom, Li & Kirubar
     (11) P+ = (I - K H) P- (I - K H)^T + K R K^T        (Joseph form, stays SPD)
     (12) log-likelihood = -1/2 (NIS + ln(2 pi S))
 
+Optional iterated update (`iterations` > 1, Gauss-Newton on the range; Bar-Shalom et al. sec.
+10.3.2), from x_0 = x-, each pass re-linearised at the last iterate with the prior's P-:
+    (13) h(x_i), H_i = dh/dx at x_i
+    (14) y_i = z - h(x_i) - H_i (x- - x_i),   S_i = H_i P- H_i^T + R
+    (15) x_{i+1} = x- + K_i y_i,               K_i = P- H_i^T / S_i
+    (16) P+ = (I - K_i H_i) P- (I - K_i H_i)^T + K_i R K_i^T   with the last pass's K_i, H_i
+One pass is (9)-(11). Stopped once a pass moves the position by well below the range noise.
+
 Optional second-order correction (`second_order=True`, the Gaussian second-order filter,
 Bar-Shalom et al. sec. 10.3.3, written out for the range): the range is curved across the line
 of sight, d2h/dp2 = t t^T / h with t the unit tangent in the plane (range_model.second_order_terms,

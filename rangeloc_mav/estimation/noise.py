@@ -132,11 +132,6 @@ class RangeNoiseEstimator:
         self._settled_scale = 1.0
         self._added = 0
 
-    @property
-    def samples(self) -> int:
-        """Triplets in the window."""
-        return len(self._ratios)
-
     def add(self, time_s: float, z: float, nominal_sigma: float, from_message: bool = False) -> None:
         self._message_sigma = from_message
         recent = self._recent

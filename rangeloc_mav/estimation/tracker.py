@@ -238,13 +238,13 @@ class TargetTracker:
         the noise is being learned, a NIS against too small a noise says "more noise than I was
         told", not "wrong filter". Never scaled up: an early noise estimate that an outlier
         inflated must not turn old ranges into evidence against the filter."""
-        now, window = self.noise.upper_scale_sq, self._nis
+        scale_sq, window = self.noise.upper_scale_sq, self._nis
         c = self._window_cache  # asked twice per range (the monitor, then the estimate): once is enough
-        if c is not None and c[0] == now and c[1] == len(window) and c[2] is window[-1]:
+        if c is not None and c[0] == scale_sq and c[1] == len(window) and c[2] is window[-1]:
             return c[3]
-        mean = sum(nis * min(1.0, s2 / now) for nis, s2 in window) / len(window)
+        mean = sum(nis * min(1.0, s2 / scale_sq) for nis, s2 in window) / len(window)
         # holding the last entry keeps its identity unique: any append gives a new last object
-        self._window_cache = (now, len(window), window[-1], mean)
+        self._window_cache = (scale_sq, len(window), window[-1], mean)
         return mean
 
     def _consistent(self) -> bool:

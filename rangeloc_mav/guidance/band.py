@@ -13,7 +13,8 @@ The range the strategy sees is |rel_pos|, from the estimate.
 
 Close/open solve the law's problem with one more constraint, exactly (no search):
   maximise J(gamma) over the turn arc |wrap(gamma - prev)| <= max_turn_rate * dt
-  subject to |r_{k+1}| <= |r_k| - d (close) or |r_{k+1}| >= |r_k| + d (open), d = rate * V * Ts.
+  subject to |r_{k+1}| <= |r_k| - d (close) or |r_{k+1}| >= |r_k| + d (open), d = band_reach_share x
+  the most range the step can take off (put on), flying along -rbar (+rbar).
 With r_{k+1} = rbar + s u(gamma) the constraint is |rbar| cos(gamma - phi) <= c (>= c for open),
 c = (R^2 - |rbar|^2 - s^2) / (2 s), R the goal range, phi = atan2(rbar): an arc of headings whose
 ends are where the circle of reachable r_{k+1} meets the circle of radius R. The maximiser lies among

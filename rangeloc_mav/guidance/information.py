@@ -1,6 +1,6 @@
 """Information metrics for range-only localisation: the paper's FIM (Eqs. 4-5) and the PCRLB.
 
-Frames as in the law (ALGORITHM.md): `rel_pos` = observer minus target, (north, east), m.
+Frames as in the law (docs/guidance.md): `rel_pos` = observer minus target, (north, east), m.
 The target state, where one is used, is [north, east, v_north, v_east], the EKF's order.
 
 Equations (paper numbers where the paper has them):

@@ -1,7 +1,8 @@
 """The paper's one-step optimal heading (He, Shin, Tsourdos 2019, Algorithm 1), made globally optimal.
 
-Frames (ALGORITHM.md): paper x = north, paper y = east, heading gamma = MAVLink yaw (rad, from
-north, clockwise seen from above). `rel_pos` r_k = observer minus target; `target_step` = v_t * Ts.
+Frames (docs/guidance.md, "Signature, frames, units, signs"): paper x = north, paper y = east,
+heading gamma = MAVLink yaw (rad, from north, clockwise seen from above). `rel_pos` r_k = observer
+minus target; `target_step` = v_t * Ts.
 
 The objective (Eqs. 6, 13, 15) is J(gamma) = sin^2(angle between r_k and r_{k+1}) with
 r_{k+1} = rbar + s * u(gamma), rbar = r_k - target_step, s = V * Ts, u = [cos, sin].
@@ -12,8 +13,8 @@ dJ/dgamma = 0 factors (Eqs. 17-20) into three families:
   (20b) r_k . r_{k+1} = 0     J = 1, the family the paper drops ("orthogonal"), reachable near the
                               target, needs |r_k . rbar| <= s |r_k|.
 With a turn limit the global maximiser lies among the stationary points inside the feasible arc and
-the arc's two ends (ALGORITHM.md point 4). We evaluate J on that set and keep the best, ties broken
-toward the previous heading (Eq. 33).
+the arc's two ends (docs/guidance.md, "What the law does beyond the paper"). We evaluate J on that
+set and keep the best, ties broken toward the previous heading (Eq. 33).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ Family = Literal[
 
 
 def wrap_angle(angle: float) -> float:
-    """Wrap to (-pi, pi] (ALGORITHM.md point 3: every heading difference is wrapped)."""
+    """Wrap to (-pi, pi] (every heading difference is wrapped, so the turn limit holds across +-pi)."""
     w = math.pi - (math.pi - angle) % TWO_PI
     # For angle just above pi, (pi - angle) % 2pi rounds up to 2pi and w would be -pi.
     return math.pi if w == -math.pi else w
@@ -127,7 +128,7 @@ def decide_heading(
     by = y - target_step[1]
     rr = x * x + y * y
     half_arc = max_turn_rate * dt
-    limited = half_arc < math.pi  # ALGORITHM.md point 4: gamma_max >= pi means no limit
+    limited = half_arc < math.pi  # gamma_max >= pi: the whole circle, no limit
     prev = wrap_angle(prev_heading)
 
     # Stationary points as (heading, family). Both families reduce to |a| cos(gamma - phi) = c.
@@ -157,7 +158,7 @@ def decide_heading(
 
     # Candidates: stationary points inside the arc, the arc's ends, and prev itself (J may be flat).
     cands: list[tuple[float, Family]] = []
-    unconstrained_j = -1.0
+    best_j_outside_arc = -1.0
     for h, family in stationary:
         if not limited or abs(wrap_angle(h - prev)) <= half_arc + _ARC_EPS:
             cands.append((h, family))
@@ -167,7 +168,7 @@ def decide_heading(
             d = rr * (nx * nx + ny * ny)
             if d > 0.0:
                 c = x * ny - nx * y
-                unconstrained_j = max(unconstrained_j, c * c / d)
+                best_j_outside_arc = max(best_j_outside_arc, c * c / d)
     if limited:
         cands.append((prev - half_arc, "arc_end"))
         cands.append((prev + half_arc, "arc_end"))
@@ -190,7 +191,7 @@ def decide_heading(
     best_j, _, best_h, best_family = min((sc for sc in scored if sc[0] >= top - _TIE_TOL),
                                          key=lambda sc: sc[1])
 
-    turn_limited = limited and unconstrained_j > best_j + 1e-9
+    turn_limited = limited and best_j_outside_arc > best_j + 1e-9
     return HeadingDecision(wrap_angle(best_h), best_j, best_family, turn_limited)
 
 

@@ -50,7 +50,7 @@ class _Problem:
         self.s = speed * dt
         self.prev = wrap_angle(prev_heading)
         half = max_turn_rate * dt
-        self.circle = half >= math.pi  # ALGORITHM.md point 4: no limit
+        self.circle = half >= math.pi  # the whole circle: no limit
         self.lo, self.hi = (-math.pi, math.pi) if self.circle else (-half, half)
 
     def gains(self, offsets: np.ndarray) -> np.ndarray:

@@ -3,7 +3,8 @@
 A strategy maps a GuidanceProblem (the law's inputs, from the estimate) to a HeadingDecision.
 `analytic` is the paper's law (Algorithm 1, globally optimal); `pso` the numerical one-step
 reference; `orbit` circles the estimate at a fixed radius (in the style of Cao 2015);
-`straight` keeps the heading (the unobservable baseline); `band` regulates range (issue 11).
+`straight` keeps the heading (the unobservable baseline); `band` regulates range (issue 11);
+`plan` (the default) flies what separates a ring start's hypotheses, then tracks (guidance/plan.py).
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def orbit_course(rel_pos: tuple[float, float], radius: float, side: int = 1) -> 
         raise ValueError("rel_pos is zero: the range to the target must be > 0")
     bearing = math.atan2(y, x)  # target -> observer
     correction = math.atan((r - radius) / max(radius * 0.5, 1e-6))
-    if side > 0:  # in this order, `orbit`'s arithmetic of before, to the last bit
+    if side > 0:  # this order of operations keeps `orbit`'s figures bit-identical
         return bearing + math.pi / 2 + correction
     return bearing - math.pi / 2 - correction
 

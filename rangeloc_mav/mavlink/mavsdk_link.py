@@ -288,7 +288,7 @@ class MavsdkLink(MavlinkLink):
             self._stats.mavsdk_errors["setpoint not velocity+yaw LOCAL_NED"] += 1
             return False
         assert self._offboard is not None
-        # MAVSDK takes yaw in degrees and puts radians on the wire (MAVLINK.md, measured).
+        # MAVSDK takes yaw in degrees and puts radians on the wire (docs/mavsdk.md, measured).
         sp = VelocityNedYaw(float(msg.vx), float(msg.vy), float(msg.vz), math.degrees(msg.yaw))
         try:
             # The plugin's sync call: it only stores and sends the setpoint (no ACK), so it runs in

@@ -27,7 +27,7 @@ UINT16_MAX = 0xFFFF
 MAV_COMP_ID_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1  # 1
 MAV_COMP_ID_ONBOARD_COMPUTER = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 
-# Velocity + yaw, everything else ignored: what MAVSDK's set_velocity_ned sends (MAVLINK.md).
+# Velocity + yaw, everything else ignored: what MAVSDK's set_velocity_ned sends (docs/mavsdk.md).
 # Bits set: ignore x, y, z (0-2), ignore afx, afy, afz (6-8), ignore yaw_rate (11).
 VELOCITY_YAW_TYPE_MASK = 0x09C7
 

@@ -1,6 +1,6 @@
 """The guidance service: asyncio shell around the pure supervisor, localiser and streamer.
 
-Data flow (ARCHITECTURE.md): datagram -> MavlinkLink (codec, tlog) -> MessageFilter ->
+Data flow (README, "What is in it"): datagram -> MavlinkLink (codec, tlog) -> MessageFilter ->
   LOCAL_POSITION_NED -> PoseHistory, supervisor, streamer altitude
   HEARTBEAT (the autopilot's only) -> supervisor (mode, armed, link health)
   DISTANCE_SENSOR (the configured source) -> Localiser.step(range, pose at the range's time)
@@ -29,9 +29,10 @@ from typing import Any, Protocol, get_args
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from rangeloc_mav.config import AppConfig
+from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.guidance.information import FisherAccumulator
 from rangeloc_mav.guidance.law import Family, wrap_angle
-from rangeloc_mav.localiser import Localiser, OwnState
+from rangeloc_mav.localiser import Command, Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec
 from rangeloc_mav.mavlink.link import LinkStats, MavlinkLink
@@ -43,6 +44,7 @@ from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStream
 from rangeloc_mav.service.supervisor import (
     STATE_CODES,
     TRACKING_EXIT_FACTOR,
+    Action,
     ArmCommand,
     EngageCommand,
     State,
@@ -116,7 +118,7 @@ class Service:
         # auto_engage only: with wait_for_pilot the service never selects the mode, restarted or not
         auto = config.engagement.policy == "auto_engage"
         self.flight_record = open_record(config.logging.tlog_dir) if auto else FlightRecord(None)
-        self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude, now=0.0,
+        self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude,
                                      engaged_before=self.flight_record.recorded)
         self.filter = mm.MessageFilter(
             autopilot_system=config.autopilot.system_id,
@@ -157,7 +159,7 @@ class Service:
         self._vehicle_time: tuple[float, float] | None = None
         self._boot_s: float | None = None  # the last time_boot_ms / 1000 heard
         self._boot_offset = 0.0  # service s - boot s: grows at each reboot, so the clock never goes back
-        self._pending: list[Any] = []  # supervisor actions not carried out yet (_apply)
+        self._pending: list[Action] = []  # supervisor actions not carried out yet (_apply)
         self._applying = False
         # Position resets by cause (PositionEvent.reset: "origin moved" = an accepted position jump,
         # the autopilot's EKF moved its local origin; "time went backwards" = a reboot).
@@ -469,7 +471,7 @@ class Service:
         log.info("requested message rates on our link: %s",
                  ", ".join(f"{mavlink2.mavlink_map[m].msgname} {hz:g} Hz" for m, hz in MESSAGE_RATES.items()))
 
-    def _on_range(self, m: Any, now: float) -> None:
+    def _on_range(self, m: RangeMeasurement, now: float) -> None:
         pose = self.poses.at(m.time_s)
         if pose is None:
             # Not fresh data: a range that cannot be placed never reaches the estimator, and while
@@ -493,7 +495,7 @@ class Service:
         if cmd is not None and est is not None:
             velocity = cmd.velocity  # the clearance rule is the core's (guidance/clearance.py)
             self.commands_sent["standoff_limited"] += int(cmd.limited is not None)
-            self.streamer.set_command(velocity, cmd.yaw)
+            self.streamer.set_command(velocity, cmd.heading)
         # After the setpoint: counters, the FIM and the tlog record are not on the range -> setpoint path.
         self._count_reinits()
         if up.accepted:
@@ -519,7 +521,8 @@ class Service:
             logged = self.localiser.tracker.estimate()
             self._record(mm.estimate_record(est if logged is None else logged))
 
-    def _record_decision(self, cmd: Any, velocity: tuple[float, float], range_m: float, pose: Any) -> None:
+    def _record_decision(self, cmd: Command, velocity: tuple[float, float], range_m: float,
+                         pose: mm.PositionSample) -> None:
         """A flown guidance decision: RL_CMD in the tlog, and the turn-rate counter."""
         if self._last_cmd is not None and cmd.time_s > self._last_cmd[0]:
             dh = wrap_angle(cmd.heading - self._last_cmd[1])
@@ -530,12 +533,12 @@ class Service:
         self._record(mm.decision_record(
             cmd.time_s, heading=cmd.heading, objective=d.gain, family=FAMILY_CODES.get(d.family, -1),
             turn_limited=d.turn_limited, range_m=range_m, vn=velocity[0], ve=velocity[1],
-            yaw=cmd.yaw, observer_north=pose.north, observer_east=pose.east, observer_down=pose.down,
+            yaw=cmd.heading, observer_north=pose.north, observer_east=pose.east, observer_down=pose.down,
             state_code=STATE_CODES[self.supervisor.state],
             det_fim=self.fim.det if self.fim.count >= 2 else math.nan,
         ))
 
-    def _add_fim(self, observer: tuple[float, float], target: Any, sigma_m: float | None,
+    def _add_fim(self, observer: tuple[float, float], target: tuple[float, float], sigma_m: float | None,
                  height: float) -> None:
         rel = (observer[0] - float(target[0]), observer[1] - float(target[1]), height)
         sigma = self.config.estimator.sigma_r if sigma_m is None else sigma_m
@@ -595,7 +598,7 @@ class Service:
             self._applying = False
         self.flight_record.sync(self.supervisor.flight_engaged)
 
-    def _carry_out(self, a: Any) -> None:
+    def _carry_out(self, a: Action) -> None:
         sys_id, comp = self.config.autopilot.system_id, self.config.autopilot.component_id
         flavour = self.flavour or "px4"
         if isinstance(a, StateChange):

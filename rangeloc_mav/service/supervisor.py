@@ -108,7 +108,8 @@ _FAILSAFE = "failsafe"
 _GEOFENCE = "geofence"
 _SHUTDOWN = "shutdown"
 
-# PX4 enters OFFBOARD only after setpoints streamed for about 1 s (MAVLINK.md); wait a bit longer.
+# PX4 enters OFFBOARD only after setpoints streamed for about 1 s (measured on PX4 SITL, docs/sitl.md);
+# wait a bit longer.
 PX4_PRESTREAM_S = 1.5
 # A pilot latch clears when the pilot selects our mode again while we send nothing, once every
 # heartbeat has shown it for this long: one heartbeat that comes late, or a late burst over a second
@@ -152,7 +153,6 @@ class Supervisor:
         safety: SafetyConfig,
         *,
         altitude: float,
-        now: float = 0.0,
         engaged_before: bool = False,
     ) -> None:
         self.engagement = engagement
@@ -216,7 +216,6 @@ class Supervisor:
         elif self._ours_since == math.inf:
             self._ours_since = now  # the first of a run of heartbeats in our mode
         self._mode_ours, self._mode_name, self._armed = mode_ours, mode_name, armed
-        actions: list[Action] = []
         if was_armed and not armed:  # disarmed: the flight is over
             self._flight_engaged = False
             if self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
@@ -231,7 +230,7 @@ class Supervisor:
         if mode_ours:
             self._engaged_once = True
             self._armed_once = self._armed_once or armed
-        return actions + self._update(now)
+        return self._update(now)
 
     def position(self, now: float, north: float, east: float, altitude: float) -> list[Action]:
         """A fresh LOCAL_POSITION_NED (altitude = -down, m above the local origin)."""
@@ -280,10 +279,6 @@ class Supervisor:
         return self._update(now)
 
     # --- facts --------------------------------------------------------------------------------
-
-    @property
-    def flavour(self) -> str | None:
-        return self._flavour
 
     @property
     def flight_engaged(self) -> bool:
@@ -418,7 +413,7 @@ class Supervisor:
                 and _due(self._last_arm_cmd, now):
             self._last_arm_cmd = now
             actions.append(ArmCommand())
-            # ArduPilot disarms on the ground if the takeoff does not follow at once (MAVLINK.md);
+            # ArduPilot disarms on the ground if the takeoff does not follow at once (docs/sitl.md);
             # PX4 climbs on the setpoints' vd instead.
             if e.takeoff and self._flavour == "ardupilot" and (self._alt or 0.0) < AIRBORNE_M:
                 self._last_takeoff_cmd = now
