@@ -25,6 +25,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from rangeloc_mav.estimation.ekf import process_noise, transition  # (P2): the filter's own model
+
 Vec2 = tuple[float, float] | Sequence[float] | np.ndarray
 
 
@@ -89,17 +91,6 @@ def one_step_det(rel_pos_k: Vec2, rel_pos_k1: Vec2, sigma_r: float) -> float:
     bx, by = _unit_los(rel_pos_k1)
     s = ax * by - ay * bx  # sin(eta_{k+1} - eta_k) from the unit vectors, no atan2 needed
     return s * s / _check_sigma(sigma_r) ** 4
-
-
-def transition(dt: float) -> np.ndarray:
-    """(P2) constant-velocity F over dt (state [n, e, vn, ve])."""
-    return np.array([[1.0, 0.0, dt, 0.0], [0.0, 1.0, 0.0, dt], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-
-
-def process_noise(q: float, dt: float) -> np.ndarray:
-    """(P2) white-noise-acceleration Q over dt with spectral density q (m^2/s^3)."""
-    a, b, c = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
-    return np.array([[a, 0.0, b, 0.0], [0.0, a, 0.0, b], [b, 0.0, c, 0.0], [0.0, b, 0.0, c]])
 
 
 def _check_prior(p0: np.ndarray | Sequence[Sequence[float]], q: float, sigma_r: float) -> np.ndarray:
@@ -201,7 +192,7 @@ def pcrlb_series(
     f = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
     f[:, 0, 2] = d
     f[:, 1, 3] = d
-    qa, qb, qc = q * d**3 / 3.0, q * d**2 / 2.0, q * d  # (P2)
+    qa, qb, qc = q * d**3 / 3.0, q * d**2 / 2.0, q * d  # (P2): process_noise, one per step
     qm = np.zeros((n, 4, 4))
     qm[:, 0, 0] = qm[:, 1, 1] = qa
     qm[:, 0, 2] = qm[:, 2, 0] = qm[:, 1, 3] = qm[:, 3, 1] = qb
