@@ -30,9 +30,12 @@ from typing import Literal
 
 from rangeloc_mav.config import GuidanceConfig
 from rangeloc_mav.guidance.law import (
+    _ARC_EPS,
+    _TIE_TOL,
     Family,
     HeadingDecision,
     _check_inputs,
+    _gain,
     decide_heading,
     information_gain,
     wrap_angle,
@@ -41,19 +44,7 @@ from rangeloc_mav.guidance.strategies import GuidanceProblem, turn_limited
 
 Mode = Literal["inside", "close", "open"]
 
-_TIE_TOL = 1e-12  # as in the law: J within this is a tie, the heading nearer prev wins
-_ARC_EPS = 1e-12  # rounding at an arc's end still counts as inside
 _CONSTRAINT_EPS = 1e-9  # m^2 slack on the range constraint (boundary candidates sit exactly on it)
-
-
-def _gain(x: float, y: float, bx: float, by: float, s: float, rr: float, h: float) -> float:
-    nx = bx + s * math.cos(h)  # Eq. 13
-    ny = by + s * math.sin(h)
-    d = rr * (nx * nx + ny * ny)
-    if d == 0.0:
-        return 0.0
-    c = x * ny - nx * y  # Eq. 15
-    return c * c / d
 
 
 def _cross(x: float, y: float, bx: float, by: float, s: float, h: float) -> float:

@@ -102,13 +102,19 @@ def information_gain(
 ) -> float:
     """J(heading) = sin^2 of the bearing change over one step (Eq. 15). 0 if r_{k+1} = 0."""
     x, y = rel_pos
-    s = speed * dt
-    nx = x - target_step[0] + s * math.cos(heading)  # Eq. 13
-    ny = y - target_step[1] + s * math.sin(heading)
-    d = (x * x + y * y) * (nx * nx + ny * ny)
+    return _gain(x, y, x - target_step[0], y - target_step[1], speed * dt, x * x + y * y, heading)
+
+
+def _gain(x: float, y: float, bx: float, by: float, s: float, rr: float, h: float) -> float:
+    """Eq. 15 at heading h: J = sin^2 of the angle between r_k = (x, y) and r_{k+1} = rbar + s u(h)
+    (Eq. 13), rbar = (bx, by), rr = |r_k|^2; 0 where r_{k+1} = 0. (decide_heading's loops have it
+    inlined: they are the law's hot path.)"""
+    nx = bx + s * math.cos(h)  # Eq. 13
+    ny = by + s * math.sin(h)
+    d = rr * (nx * nx + ny * ny)
     if d == 0.0:
         return 0.0
-    c = x * ny - nx * y
+    c = x * ny - nx * y  # Eq. 15
     return c * c / d
 
 
@@ -162,7 +168,7 @@ def decide_heading(
     for h, family in stationary:
         if not limited or abs(wrap_angle(h - prev)) <= half_arc + _ARC_EPS:
             cands.append((h, family))
-        else:  # the best J the turn limit gave away, for `turn_limited`
+        else:  # the best J the turn limit gave away, for `turn_limited` (_gain, inlined)
             nx = bx + s * math.cos(h)
             ny = by + s * math.sin(h)
             d = rr * (nx * nx + ny * ny)
@@ -175,7 +181,7 @@ def decide_heading(
     cands.append((prev, "previous"))
 
     scored = []
-    for h, family in cands:
+    for h, family in cands:  # _gain, inlined
         nx = bx + s * math.cos(h)  # Eq. 13
         ny = by + s * math.sin(h)
         d = rr * (nx * nx + ny * ny)
