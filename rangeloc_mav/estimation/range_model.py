@@ -53,6 +53,12 @@ def range_sigma(sigma_r: float, z: float, height: float, sigma_alt: float) -> fl
     return math.sqrt(sigma_r * sigma_r + (c * sigma_alt) ** 2)
 
 
+def horizontal_distance(z: float, height: float) -> float:
+    """(R5): the horizontal distance at which a 3-D distance z is reached from `height` above (0 when
+    z <= height: anywhere below is within z)."""
+    return math.sqrt(max(z * z - height * height, 0.0))
+
+
 def ring_radius(z: float, sigma: float, height: float) -> tuple[float, float]:
     """(R5) horizontal radius and its 1-sigma for a range z +- sigma from `height` above the target.
 

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rangeloc_mav.estimation.range_model import horizontal_distance
+
 MEDIAN_SAMPLES = 5  # ranges in the median (10 Hz: 0.5 s; two outliers in five cannot move it)
 CLEARANCE_SIGMAS = 2.0  # the measured distance is taken this many range sigmas short
 RATE_WINDOWS_S = (1.0, 3.0)  # s of ranges in the closing-rate fits: a fast pass, a slow walk-in
@@ -90,9 +92,9 @@ def limit_standoff(
     dn, de = observer[0] - target[0], observer[1] - target[1]
     dist = math.hypot(dn, de)
     if distance is not None and math.isfinite(distance):
-        dist = min(dist, math.sqrt(max(distance * distance - height * height, 0.0)))
+        dist = min(dist, horizontal_distance(distance, height))
     if height != 0.0:
-        min_standoff = math.sqrt(max(min_standoff * min_standoff - height * height, 0.0))
+        min_standoff = horizontal_distance(min_standoff, height)
     if min_standoff <= 0 or not math.isfinite(dist) or (dn == 0.0 and de == 0.0):
         return velocity, False
     norm = math.hypot(dn, de)
@@ -197,7 +199,7 @@ class RangeClearance:
         """The command `velocity` with the rule applied, the observer `height` m above a target
         estimated at `target` with `position_sigma` (m, 1-sigma) moving at `target_velocity`
         (m/s); `sigma` the range noise (m); `own_velocity` the observer's now (m/s)."""
-        standoff_h = math.sqrt(max(self.min_standoff ** 2 - height * height, 0.0))
+        standoff_h = horizontal_distance(self.min_standoff, height)
         if standoff_h <= 0.0:  # high enough above the target that no horizontal motion can close in
             self._flee = None
             return Clearance(velocity)
@@ -224,7 +226,7 @@ class RangeClearance:
         vt = target_velocity if trusted and all(map(math.isfinite, target_velocity)) else (0.0, 0.0)
         v = (velocity[0] - vt[0], velocity[1] - vt[1])
         limited = None
-        d = math.sqrt(max(measured * measured - height * height, 0.0))  # horizontal, measured
+        d = horizontal_distance(measured, height)  # horizontal, measured
         if trusted:  # (1) no inward speed along the estimate's direction beyond the allowed
             v, bound = limit_standoff(v, observer, target, self.min_standoff, self.horizon_s, height,
                                       distance=measured)
