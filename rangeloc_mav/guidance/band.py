@@ -36,6 +36,7 @@ from rangeloc_mav.guidance.law import (
     HeadingDecision,
     _check_inputs,
     _gain,
+    _stationary_points,
     decide_heading,
     information_gain,
     wrap_angle,
@@ -105,17 +106,9 @@ def range_constrained_heading(
             w = math.acos(k)
             boundary = [phi + w, phi - w]
             cands += boundary
-    # The law's stationary points (law.py: families 20a and 20b). The side's own edge is where the
-    # line of sight does not turn (J = 0), never a maximiser, so it needs no candidate.
-    if rho >= s:
-        w = math.acos(-s / rho)
-        cands += [phi + w, phi - w]
-    rnorm = math.sqrt(rr)
-    kk = -(x * bx + y * by) / (s * rnorm)
-    if -1.0 <= kk <= 1.0:
-        theta = math.atan2(y, x)
-        w = math.acos(kk)
-        cands += [theta + w, theta - w]
+    # The law's stationary points (families 20a and 20b). The side's own edge is where the line of
+    # sight does not turn (J = 0), never a maximiser, so it needs no candidate.
+    cands += [h for h, _ in _stationary_points(x, y, bx, by, s, rr)]
 
     best_h = math.nan
     best_j = -1.0

@@ -105,6 +105,28 @@ def information_gain(
     return _gain(x, y, x - target_step[0], y - target_step[1], speed * dt, x * x + y * y, heading)
 
 
+def _stationary_points(
+    x: float, y: float, bx: float, by: float, s: float, rr: float
+) -> list[tuple[float, Family]]:
+    """The headings where dJ/dh = 0, as (heading, family), for r_k = (x, y), rbar = (bx, by), s = V Ts,
+    rr = |r_k|^2. Both families reduce to |a| cos(gamma - phi) = c."""
+    stationary: list[tuple[float, Family]] = []
+    rho = math.hypot(bx, by)
+    if rho >= s:  # (20a) rbar . u = -s; Eqs. 25-26 in the form gamma = phi +- acos(-s/|rbar|)
+        phi = math.atan2(by, bx)
+        w = math.acos(-s / rho)
+        stationary.append((phi + w, "tangent"))
+        stationary.append((phi - w, "tangent"))
+    rnorm = math.sqrt(rr)
+    k = -(x * bx + y * by) / (s * rnorm)  # (20b) r_k . u = -(r_k . rbar) / s
+    if -1.0 <= k <= 1.0:
+        theta = math.atan2(y, x)
+        w = math.acos(k)
+        stationary.append((theta + w, "orthogonal"))
+        stationary.append((theta - w, "orthogonal"))
+    return stationary
+
+
 def _gain(x: float, y: float, bx: float, by: float, s: float, rr: float, h: float) -> float:
     """Eq. 15 at heading h: J = sin^2 of the angle between r_k = (x, y) and r_{k+1} = rbar + s u(h)
     (Eq. 13), rbar = (bx, by), rr = |r_k|^2; 0 where r_{k+1} = 0. (decide_heading's loops have it
@@ -137,21 +159,8 @@ def decide_heading(
     limited = half_arc < math.pi  # gamma_max >= pi: the whole circle, no limit
     prev = wrap_angle(prev_heading)
 
-    # Stationary points as (heading, family). Both families reduce to |a| cos(gamma - phi) = c.
-    stationary: list[tuple[float, Family]] = []
+    stationary = _stationary_points(x, y, bx, by, s, rr)
     rho = math.hypot(bx, by)
-    if rho >= s:  # (20a) rbar . u = -s; Eqs. 25-26 in the form gamma = phi +- acos(-s/|rbar|)
-        phi = math.atan2(by, bx)
-        w = math.acos(-s / rho)
-        stationary.append((phi + w, "tangent"))
-        stationary.append((phi - w, "tangent"))
-    rnorm = math.sqrt(rr)
-    k = -(x * bx + y * by) / (s * rnorm)  # (20b) r_k . u = -(r_k . rbar) / s
-    if -1.0 <= k <= 1.0:
-        theta = math.atan2(y, x)
-        w = math.acos(k)
-        stationary.append((theta + w, "orthogonal"))
-        stationary.append((theta - w, "orthogonal"))
     if abs(rho - s) < _DEGENERATE_STEP * s:
         # |rbar| ~ V Ts: a stationary point can put r_{k+1} at (numerically) 0, where J is rounding
         # noise and its supremum is only approached, from either side. Add both sides instead.
