@@ -284,46 +284,12 @@ class TargetTracker:
         if m.time_s - t > cfg.max_predict_gap:
             return self._start(m, obs, cfg.init.reinit_mode, "gap longer than max_predict_gap")
 
-        bank = self._bank
-        hover_exit = False  # a ring bank that ran on a hover: start it again from this range
-        if bank is not None and not bank.moved:
-            if bank.left_hover(obs):
-                # the bank ran on ranges from a hovering observer, which fix the range and its rate
-                # but not the bearing, and gave its hypotheses spurious information (left_hover).
-                # A ring bank is started again from this range once the old bank's gate has let it
-                # through (a fresh ring on an outlier would put every hypothesis off the target)
-                hover_exit = not bank.around_prior
-                if bank.around_prior:
-                    log.debug("prior bank reopened at t=%.3f: the observer left its hover", m.time_s)
-                    bank.reopen(obs)
-            elif bank.moved:  # set off at once: split the velocity prior (RingBank.split_velocity)
-                bank.split_velocity(obs)
-        if self._bank is not None:
-            ok, nis, self._loglik = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
-            health = self._bank.health(cfg.max_position_sigma) if ok else None
-        else:
-            assert self._ekf is not None
-            if self._shadow is not None and self._shadow_accepts(m, sigma, obs):
-                return self._revert(m)
-            self._ekf.predict(m.time_s)
-            ok, nis, loglik = self._ekf.update(m.range_m, sigma, obs, self.gate)
-            # (12) with the NIS clipped at the gate: an outlier costs every model about alike
-            self._loglik = float(loglik + 0.5 * (nis - self.gate) if nis > self.gate else loglik)
-            if ok and self._batch is not None:
-                self._refine(m, sigma, obs)
-            health = self._ekf.health(cfg.max_position_sigma) if ok else None
-        if not ok and math.isnan(nis):  # NaN in the filter, not an outlier
-            return self._start(m, obs, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
+        hover_exit = self._hover_transition(m.time_s, obs)
+        if self._bank is None and self._shadow is not None and self._shadow_accepts(m, sigma, obs):
+            return self._revert(m)
+        ok, nis, health = self._update_filter(m, sigma, obs)
         if not ok:
-            if hover_exit and self._bank is not None:
-                self._bank.defer_hover_exit()  # the next range asks again
-            if self._consecutive_rejections == 0:
-                self._run_started = m.time_s
-            if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
-                if self._can_inflate(m.time_s):
-                    return self._inflate(m, obs)
-                return self._start(m, obs, cfg.init.reinit_mode, "too many consecutive rejections")
-            return self._reject(Rejection(m.time_s, GATE_REASON, m.range_m, nis), count_toward_reinit=True)
+            return self._not_accepted(m, obs, nis, hover_exit)
         if health is not None:
             return self._start(m, obs, cfg.init.reinit_mode, f"unhealthy: {health}")
         self._consecutive_rejections = 0
@@ -335,27 +301,11 @@ class TargetTracker:
             return up
         if self._bank is not None:
             self._keep_ring_range(m.time_s, m.range_m, sigma, obs)
-            single = self._bank.collapsed()
-            if single is not None:
-                log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", m.time_s, len(self._bank))
-                prior_started = self._bank.t0 if self._bank.around_prior else None
-                self._ekf, self._bank = single, None
-                self._relinearise_collapse(m.time_s, prior_started)
-                self._single_since = m.time_s
-                self._nis.clear()
-                self._nis_t.clear()
+            self._collapse_if_resolved(m.time_s)
         elif cfg.consistency_window > 0:
-            self._nis.append((nis, self.noise_scale**2))
-            self._nis_t.append(m.time_s)
-            if len(self._nis) == cfg.consistency_window:
-                mean = self._window_mean()
-                if mean > cfg.consistency_nis:
-                    why = f"inconsistent: mean NIS {mean:.1f} over the last {cfg.consistency_window} ranges"
-                    if not self._can_widen(m.time_s):
-                        return self._start(m, obs, cfg.init.reinit_mode, why)
-                    self._widen(m, why)
-                    self.accepted += 1
-                    return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
+            widened = self._check_consistency(m, obs, nis)
+            if widened is not None:
+                return widened
         self.accepted += 1
         est = self._estimate(None)
         if est is not None and est.converged and self._bank is None:
@@ -363,6 +313,93 @@ class TargetTracker:
                 self._converged_since = m.time_s
             self._settled = self._batch is None
         return TrackerUpdate(True, None, est, False, self._loglik)
+
+    def _hover_transition(self, time_s: float, obs: Geometry) -> bool:
+        """A bank that has not moved yet: True when it ran on a hover that this range ends, and a ring
+        bank is to start again from the range (once the old bank's gate has let it through: a fresh
+        ring on an outlier would put every hypothesis off the target). Ranges from a hovering
+        observer fix the range and its rate but not the bearing, and gave the hypotheses spurious
+        information (RingBank.left_hover); a prior bank is reopened instead. A bank that set off at
+        once has its velocity prior split (RingBank.split_velocity)."""
+        bank = self._bank
+        if bank is None or bank.moved:
+            return False
+        if bank.left_hover(obs):
+            if not bank.around_prior:
+                return True
+            log.debug("prior bank reopened at t=%.3f: the observer left its hover", time_s)
+            bank.reopen(obs)
+        elif bank.moved:
+            bank.split_velocity(obs)
+        return False
+
+    def _update_filter(
+        self, m: RangeMeasurement, sigma: float, obs: Geometry
+    ) -> tuple[bool, float, str | None]:
+        """Predict and update the bank or the EKF with the range: (accepted, NIS, what is unhealthy
+        after an accepted update or None); sets this range's log-likelihood."""
+        cfg = self.config
+        if self._bank is not None:
+            ok, nis, self._loglik = self._bank.process(m.range_m, sigma, obs, m.time_s, self.gate)
+            return ok, nis, self._bank.health(cfg.max_position_sigma) if ok else None
+        assert self._ekf is not None
+        self._ekf.predict(m.time_s)
+        ok, nis, loglik = self._ekf.update(m.range_m, sigma, obs, self.gate)
+        # (12) with the NIS clipped at the gate: an outlier costs every model about alike
+        self._loglik = float(loglik + 0.5 * (nis - self.gate) if nis > self.gate else loglik)
+        if ok and self._batch is not None:
+            self._refine(m, sigma, obs)
+        return ok, nis, self._ekf.health(cfg.max_position_sigma) if ok else None
+
+    def _not_accepted(
+        self, m: RangeMeasurement, obs: Geometry, nis: float, hover_exit: bool
+    ) -> TrackerUpdate:
+        """A range the filter did not take: NaN in the filter restarts it; an outlier is rejected,
+        and a run of max_consecutive_rejections of them widens P once, then restarts the filter."""
+        cfg = self.config
+        if math.isnan(nis):  # NaN in the filter, not an outlier
+            return self._start(m, obs, cfg.init.reinit_mode, "unhealthy: NIS is NaN")
+        if hover_exit and self._bank is not None:
+            self._bank.defer_hover_exit()  # the next range asks again
+        if self._consecutive_rejections == 0:
+            self._run_started = m.time_s
+        if self._consecutive_rejections + 1 >= cfg.max_consecutive_rejections:
+            if self._can_inflate(m.time_s):
+                return self._inflate(m, obs)
+            return self._start(m, obs, cfg.init.reinit_mode, "too many consecutive rejections")
+        return self._reject(Rejection(m.time_s, GATE_REASON, m.range_m, nis), count_toward_reinit=True)
+
+    def _collapse_if_resolved(self, time_s: float) -> None:
+        """The bank to its one surviving filter once it is resolved (RingBank.collapsed)."""
+        assert self._bank is not None
+        single = self._bank.collapsed()
+        if single is None:
+            return
+        log.debug("ring bank collapsed at t=%.3f with %d hypotheses left", time_s, len(self._bank))
+        prior_started = self._bank.t0 if self._bank.around_prior else None
+        self._ekf, self._bank = single, None
+        self._relinearise_collapse(time_s, prior_started)
+        self._single_since = time_s
+        self._nis.clear()
+        self._nis_t.clear()
+
+    def _check_consistency(self, m: RangeMeasurement, obs: Geometry, nis: float) -> TrackerUpdate | None:
+        """The consistency monitor on the single filter: a full window whose mean NIS is too high
+        widens a filter that has earned it, else restarts it; None while consistent."""
+        cfg = self.config
+        self._nis.append((nis, self.noise_scale**2))
+        self._nis_t.append(m.time_s)
+        if len(self._nis) < cfg.consistency_window:
+            return None
+        mean = self._window_mean()
+        if mean <= cfg.consistency_nis:
+            return None
+        why = f"inconsistent: mean NIS {mean:.1f} over the last {cfg.consistency_window} ranges"
+        if not self._can_widen(m.time_s):
+            return self._start(m, obs, cfg.init.reinit_mode, why)
+        self._widen(m, why)
+        self.accepted += 1
+        return TrackerUpdate(True, None, self._estimate(None), True, self._loglik)
 
     def _can_inflate(self, time_s: float) -> bool:
         """Inflate only a filter that had earned it: one that tracked on its own (accepting the
