@@ -17,7 +17,7 @@ from typing import Any, ClassVar, Literal, TypeVar
 
 import yaml
 
-from rangeloc_mav.link_url import parse_url  # pure: the config stays free of I/O modules
+from rangeloc_mav.link_url import parse_url, with_baud  # pure: the config stays free of I/O modules
 
 T = TypeVar("T")
 
@@ -32,6 +32,16 @@ class ConfigError(ValueError):
 
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
+
+
+# The keys where inf is a value with a meaning (YAML .inf); every other number must be finite.
+INFINITE_MEANS = {
+    "guidance.max_turn_rate": "no turn limit",
+    "estimator.max_range": "no upper sensor limit",
+    "safety.geofence_radius": "no geofence",
+    "estimator.widen_min_track": "always restart, never widen",
+    "estimator.max_predict_gap": "never restart for a gap",
+}
 
 
 def _coerce(value: Any, tp: Any, key: str, expert: bool = False) -> Any:
@@ -77,9 +87,14 @@ def _coerce(value: Any, tp: Any, key: str, expert: bool = False) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(key, f"expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ConfigError(key, f"number too large: {value}") from None
         if math.isnan(value):
             raise ConfigError(key, "must not be NaN")
+        if math.isinf(value) and ".".join(key.split(".")[-2:]) not in INFINITE_MEANS:
+            raise ConfigError(key, "must be finite")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -139,16 +154,28 @@ def require(condition: bool, key: str, message: str) -> None:
         raise ConfigError(key, message)
 
 
+MAX_CONFIG_BYTES = 1 << 20  # a configuration, scenario or campaign file is a few KiB
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML mapping, turning I/O and syntax errors into ConfigError."""
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise ConfigError("", f"cannot read {path}: {exc.strerror}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError("", f"{path} is over {MAX_CONFIG_BYTES // 1024} KiB: not a configuration file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("", f"{path} is not UTF-8 text (byte {exc.start})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError("", f"{path} is not valid YAML: {exc}") from None
+    except RecursionError:
+        raise ConfigError("", f"{path} is nested too deeply to be a configuration") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -207,8 +234,8 @@ class InitConfig:
         "ring_spacing_sigma", "ring_min_path_deviation", "ring_min_turn", "reinit_mode"})
 
     def __post_init__(self) -> None:
-        require(self.position_sigma > 0, "position_sigma", "must be > 0")
-        require(self.velocity_sigma > 0, "velocity_sigma", "must be > 0")
+        require(1e-3 <= self.position_sigma <= 1e5, "position_sigma", "must be in [0.001, 1e5] m")
+        require(1e-3 <= self.velocity_sigma <= 1e3, "velocity_sigma", "must be in [0.001, 1000] m/s")
         require(self.ring_hypotheses >= 4, "ring_hypotheses", "must be >= 4")
         require(0 < self.ring_prune_weight < 0.5, "ring_prune_weight", "must be in (0, 0.5)")
         require(0.5 < self.ring_collapse_weight <= 1.0, "ring_collapse_weight", "must be in (0.5, 1]")
@@ -258,7 +285,7 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         require(self.q >= 0 and math.isfinite(self.q), "q", "must be >= 0 and finite")
-        require(self.sigma_r > 0, "sigma_r", "must be > 0")
+        require(1e-3 <= self.sigma_r <= 1e3, "sigma_r", "must be in [0.001, 1000] m")
         require(0.5 < self.gate_probability < 1.0, "gate_probability", "must be in (0.5, 1)")
         require(self.max_consecutive_rejections >= 1, "max_consecutive_rejections", "must be >= 1")
         require(self.converged_radius > 0, "converged_radius", "must be > 0")
@@ -279,7 +306,7 @@ class EstimatorConfig:
         require(0 <= self.batch_window <= 30 and math.isfinite(self.batch_window), "batch_window",
                 "must be in [0, 30] s")
         require(math.isfinite(self.target_altitude), "target_altitude", "must be finite")
-        require(0 <= self.target_altitude_sigma < math.inf, "target_altitude_sigma", "must be >= 0, finite")
+        require(0 <= self.target_altitude_sigma <= 1e3, "target_altitude_sigma", "must be in [0, 1000] m")
 
 
 # pso, orbit and straight are the comparison baselines of the evaluation, not for flight
@@ -301,9 +328,9 @@ class GuidanceConfig:
     band_reach_share: float = 0.8  # band strategy: share of the fastest possible range change it asks for
 
     def __post_init__(self) -> None:
-        require(self.speed > 0 and math.isfinite(self.speed), "speed", "must be > 0")
+        require(0 < self.speed <= 100.0, "speed", "must be in (0, 100] m/s")
         require(self.max_turn_rate >= 0, "max_turn_rate", "must be >= 0")
-        require(self.period > 0, "period", "must be > 0")
+        require(0 < self.period <= 10.0, "period", "must be in (0, 10] s")
         require(self.orbit_radius > 0, "orbit_radius", "must be > 0")
         require(0 < self.standoff_min < self.range_max, "range_max", "must be > standoff_min > 0")
         require(self.band_hysteresis >= 0, "band_hysteresis", "must be >= 0")
@@ -337,6 +364,7 @@ class LinkConfig:
     def __post_init__(self) -> None:
         check_link_url(self.url, "url")
         require(self.baud > 0, "baud", "must be > 0")
+        check_link_url(with_baud(self.url, self.baud), "baud")
 
 
 @dataclass(frozen=True)
@@ -350,6 +378,8 @@ class RangeLinkConfig:
         if self.url is not None:
             check_link_url(self.url, "url")
         require(self.baud > 0, "baud", "must be > 0")
+        if self.url is not None:
+            check_link_url(with_baud(self.url, self.baud), "baud")
 
 
 @dataclass(frozen=True)
@@ -374,12 +404,14 @@ class AutopilotConfig:
     """The vehicle: whose heartbeats count (a GCS heartbeat is not the vehicle's)."""
 
     system_id: int = 1  # the vehicle: only its component-1 heartbeats count
-    component_id: int = 1  # MAV_COMP_ID_AUTOPILOT1
+    component_id: int = 1  # MAV_COMP_ID_AUTOPILOT1, the only one (heartbeats, positions, commands)
     flavour: Literal["auto", "px4", "ardupilot"] = "auto"  # auto: from HEARTBEAT.autopilot
 
     def __post_init__(self) -> None:
         _check_id(self.system_id, "system_id")
-        _check_id(self.component_id, "component_id")
+        require(self.component_id == 1, "component_id",
+                "must be 1 (MAV_COMP_ID_AUTOPILOT1): the service takes the vehicle's heartbeat, position "
+                "and command acks from its autopilot component 1 only")
 
 
 @dataclass(frozen=True)
@@ -445,7 +477,7 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         require(self.geofence_radius > 0, "geofence_radius", "must be > 0")
-        require(self.min_standoff >= 0, "min_standoff", "must be >= 0")
+        require(0 <= self.min_standoff <= 1000.0, "min_standoff", "must be in [0, 1000] m")
         require(0 < self.max_data_age <= 10.0, "max_data_age", "must be in (0, 10] s")
         require(self.link_timeout > 1.0, "link_timeout", "must be > 1 s (heartbeats come at 1 Hz)")
 

@@ -75,7 +75,17 @@ def _host_port(rest: str, url: str, default_host: str | None) -> tuple[str, int]
         if default_host is None:
             raise ValueError(f"link URL {url!r}: missing host (expected HOST:PORT)")
         host = default_host
+    # what the socket layer would refuse at open time (a NUL, an over-long DNS name or label)
+    if "\0" in host or len(host) > 253 or any(len(label) > 63 for label in host.split(".")):
+        raise ValueError(f"link URL {url!r}: {host!r} is not a host name or address")
     return host, _port(port, url, allow_zero=default_host is not None)  # udpin:HOST:0 = any free port
+
+
+def with_baud(url: str, baud: int) -> str:
+    """A serial device without its own ,BAUD gets the configured one (link.baud)."""
+    if url.startswith("/") and "," not in url:
+        return f"{url},{baud}"
+    return url
 
 
 def parse_url(url: str) -> LinkUrl:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -63,6 +64,21 @@ def test_own_and_range_ids_follow_the_vehicle() -> None:
         ({"backend": "serialport"}, "backend"),
         ({"time_scale": 0}, "time_scale"),
         ({"guidance": [1]}, "guidance"),
+        # found by fuzzing the service (2026-12-25): each was accepted and broke a flight later
+        ({"guidance": {"speed": 10**400}}, "guidance.speed"),  # OverflowError before
+        ({"guidance": {"speed": 1e300}}, "guidance.speed"),
+        ({"guidance": {"period": math.inf}}, "guidance.period"),  # every command NaN
+        ({"estimator": {"sigma_r": math.inf}}, "estimator.sigma_r"),  # never tracked
+        ({"estimator": {"target_altitude_sigma": 1e160}}, "estimator.target_altitude_sigma"),
+        ({"estimator": {"init": {"position_sigma": 1e-300}}}, "estimator.init.position_sigma"),
+        ({"estimator": {"init": {"velocity": [math.inf, 0.0]}}}, "estimator.init.velocity[0]"),
+        ({"safety": {"min_standoff": 1e300}}, "safety.min_standoff"),
+        ({"guidance": {"orbit_radius": math.inf}}, "guidance.orbit_radius"),
+        ({"link": {"url": "/dev/ttyS0", "baud": 12345}}, "link.baud"),  # failed at start before
+        ({"range_link": {"url": "/dev/ttyS1", "baud": 10**30}}, "range_link.baud"),
+        ({"link": {"url": "udpin:127.0.0.1\0:14590"}}, "link.url"),
+        ({"link": {"url": "udpout:" + "a" * 64 + ".example:14590"}}, "link.url"),
+        ({"autopilot": {"component_id": 2}}, "autopilot.component_id"),  # waited for the vehicle forever
     ],
 )
 def test_errors_name_the_dotted_key(data: dict[str, object], key: str) -> None:
@@ -72,6 +88,16 @@ def test_errors_name_the_dotted_key(data: dict[str, object], key: str) -> None:
     assert str(exc.value).startswith(key + ":")
 
 
+def test_infinity_only_where_it_means_something() -> None:
+    """inf is a value for the keys that document one (no turn limit, no geofence, ...), no other."""
+    c = from_mapping(AppConfig, {"guidance": {"max_turn_rate": math.inf},
+                                 "safety": {"geofence_radius": math.inf},
+                                 "estimator": {"max_range": math.inf}})
+    assert math.isinf(c.guidance.max_turn_rate) and math.isinf(c.safety.geofence_radius)
+    with pytest.raises(ConfigError, match="must be finite"):
+        from_mapping(AppConfig, {"guidance": {"altitude_gain": math.inf}})
+
+
 def test_load_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
         load_app_config(tmp_path / "missing.yaml")
@@ -79,6 +105,19 @@ def test_load_errors(tmp_path: Path) -> None:
     bad.write_text("link: [\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_app_config(bad)
+    # found by fuzzing (2026-12-25): tracebacks before
+    latin = tmp_path / "latin.yaml"
+    latin.write_bytes(b"\xff\xfe guidance: {}\n")
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_app_config(latin)
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("guidance: " + "[" * 2000 + "]" * 2000 + "\n")
+    with pytest.raises(ConfigError, match="nested too deeply"):
+        load_app_config(deep)
+    huge = tmp_path / "huge.yaml"
+    huge.write_text("#" * (2 << 20))
+    with pytest.raises(ConfigError, match="not a configuration file"):
+        load_app_config(huge)
 
 
 def _leaf_keys(cls: type, prefix: str = "") -> list[str]:

@@ -188,6 +188,9 @@ def test_link_drop_is_survived_and_reported(tmp_path: Path) -> None:
         ("link:\n  url: udp:nowhere\n", "link.url"),
         ("estimator:\n  sigma_rr: 1\n", "estimator.sigma_rr"),
         ("engagement:\n  policy: grab\n", "engagement.policy"),
+        ("guidance:\n  period: .inf\n", "guidance.period"),
+        ("link:\n  url: /dev/ttyS0\n  baud: 12345\n", "link.baud"),
+        ("guidance:\n  speed: " + "9" * 400 + "\n", "guidance.speed"),
     ],
 )
 def test_bad_config_exits_2_naming_the_key(tmp_path: Path, text: str, key: str) -> None:
@@ -198,3 +201,19 @@ def test_bad_config_exits_2_naming_the_key(tmp_path: Path, text: str, key: str) 
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and key in lines[0], p.stderr
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--summary-json", "/nonexistent-dir/summary.json"], "--summary-json"),  # lost at the end before
+        (["--duration", "nan"], "--duration"),  # accepted, and exited at once with 0
+        (["--duration", "-1"], "--duration"),
+    ],
+)
+def test_bad_command_line_exits_2_before_the_run(tmp_path: Path, argv: list[str], needle: str) -> None:
+    cfg = tmp_path / "ok.yaml"
+    cfg.write_text("link:\n  url: udpin:127.0.0.1:0\n")
+    p = subprocess.run([sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg), *argv],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and needle in p.stderr, (p.returncode, p.stderr)

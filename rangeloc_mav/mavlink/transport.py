@@ -100,10 +100,10 @@ class UdpTransport(Transport):
                 tr, _ = await loop.create_datagram_endpoint(
                     lambda: _DatagramProtocol(self), remote_addr=(self.url.host, self.url.port))
                 self.peer = (self.url.host, self.url.port)
-        except OSError as exc:
+        except (OSError, ValueError) as exc:  # ValueError (UnicodeError): a host the resolver refuses
             what = "listen on" if self.url.kind == "udpin" else "send to"
-            raise LinkError(exc.errno, f"{self.url}: cannot {what} {self.url.host}:{self.url.port}: "
-                                       f"{exc.strerror or exc}") from None
+            raise LinkError(getattr(exc, "errno", None), f"{self.url}: cannot {what} {self.url.host}:"
+                            f"{self.url.port}: {getattr(exc, 'strerror', None) or exc}") from None
         sock = tr.get_extra_info("socket")
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)

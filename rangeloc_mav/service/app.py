@@ -32,6 +32,7 @@ from rangeloc_mav.config import AppConfig
 from rangeloc_mav.estimation.measurements import RangeMeasurement
 from rangeloc_mav.guidance.information import FisherAccumulator
 from rangeloc_mav.guidance.law import Family, wrap_angle
+from rangeloc_mav.link_url import with_baud
 from rangeloc_mav.localiser import Command, Localiser, OwnState
 from rangeloc_mav.mavlink import messages as mm
 from rangeloc_mav.mavlink.codec import LinkSigning, MavCodec
@@ -212,13 +213,13 @@ class Service:
         own = (cfg.own_system_id, cfg.identity.component_id)
         link_cls, extra = self._link_backend()
         self.link = link_cls(
-            _with_baud(cfg.link.url, cfg.link.baud),
+            with_baud(cfg.link.url, cfg.link.baud),
             MavCodec(*own, LinkSigning(signing, link_id=0) if signing else None),
             self._on_message, self.tlog, LINK_AUTOPILOT, expect_system=cfg.autopilot.system_id, **extra,
         )
         if cfg.range_link.url is not None:
             self.range_link = MavlinkLink(
-                _with_baud(cfg.range_link.url, cfg.range_link.baud),
+                with_baud(cfg.range_link.url, cfg.range_link.baud),
                 MavCodec(*own, LinkSigning(signing, link_id=1) if signing else None),
                 self._on_message, self.tlog, LINK_RANGE, expect_system=None, name="range",
             )
@@ -441,6 +442,10 @@ class Service:
             self.flavour = status.flavour
             log.info("autopilot: %s, system %d", status.flavour, self.config.autopilot.system_id)
         elif status.flavour != self.flavour:
+            if not self.filter.rejections["heartbeat of another flavour"]:
+                log.warning("a vehicle heartbeat says %s, but the service flies a %s (autopilot.flavour: "
+                            "%s): ignored, each counted", status.flavour, self.flavour,
+                            self.config.autopilot.flavour)
             self.filter.rejections["heartbeat of another flavour"] += 1
             return
         self.gate.heard()
@@ -619,13 +624,6 @@ class Service:
             log.info("auto_engage: takeoff to %.1f m", a.altitude)
             self.commands_sent["takeoff"] += 1
             self._send(mm.takeoff_command(flavour, sys_id, comp, altitude_m=a.altitude))  # type: ignore[arg-type]
-
-
-def _with_baud(url: str, baud: int) -> str:
-    """A serial device without its own ,BAUD gets the configured one."""
-    if url.startswith("/") and "," not in url:
-        return f"{url},{baud}"
-    return url
 
 
 async def serve(config: AppConfig, notifier: SystemdNotifier | None = None) -> int:

@@ -11,6 +11,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -23,7 +24,15 @@ DEFAULT_CONFIG = "/etc/rangeloc-mav/config.yaml"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=DEFAULT_CONFIG, help=f"YAML config (default {DEFAULT_CONFIG})")
     p.add_argument("--summary-json", metavar="FILE", help="write the final counters to FILE as JSON")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S s of wall-clock time")
+    p.add_argument("--duration", type=seconds, metavar="S", help="stop after S s of wall-clock time")
+
+
+def seconds(text: str) -> float:
+    """--duration: a finite number of seconds > 0 (argparse turns the ValueError into a usage error)."""
+    value = float(text)
+    if not (value > 0 and math.isfinite(value)):
+        raise ValueError(text)
+    return value
 
 
 def setup_logging(level: str) -> None:
@@ -40,8 +49,20 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"rangeloc-mav: config {args.config}: {exc}", file=sys.stderr)
         return 2
+    if args.summary_json is not None and not _writable(args.summary_json):
+        print(f"rangeloc-mav: --summary-json {args.summary_json}: cannot write there", file=sys.stderr)
+        return 2
     setup_logging(config.logging.level)
     return run_config(config, summary_json=args.summary_json, duration=args.duration)
+
+
+def _writable(path: str) -> bool:
+    """The summary is written at the end of a run: find out now that it could be, not after."""
+    p = Path(path)
+    if p.exists():
+        return p.is_file() and os.access(p, os.W_OK)
+    parent = p.parent if str(p.parent) else Path(".")
+    return parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)
 
 
 def run_config(config: AppConfig, *, summary_json: str | None = None, duration: float | None = None) -> int:
