@@ -219,6 +219,41 @@ def test_range_link_without_autopilot_heartbeat_locks_on_first_valid_sender(
         run(main())
 
 
+def test_range_link_locks_on_the_radio_not_a_stray_heartbeat_and_relocks_after_silence() -> None:
+    """Found by fuzzing (2026-12-25): one ground-station HEARTBEAT reaching the radio's port first
+    took the range link for good (the radio's ranges then counted as stray: no range, no guidance),
+    and a radio that restarted on another port never got it back. With the service's lock_on (the
+    range source's DISTANCE_SENSOR) and relock_after_s, neither happens."""
+    async def main() -> None:
+        got: list[Any] = []
+        source = m.RangeSource(1, 158, 7)
+        link = MavlinkLink("udpin:127.0.0.1:0", MavCodec(1, 191), lambda msg, _l: got.append(msg),
+                           link_number=1, expect_system=None, name="range", lock_on=source.sent,
+                           relock_after_s=0.2)
+        await link.open()
+        gcs, radio, rebooted = udp_socket(), udp_socket(), udp_socket()
+        ds = mavlink2.MAVLink_distance_sensor_message(1, 20, 20000, 5000, 3, 7, 0, 0)
+        try:
+            gcs.sendto(MavCodec(255, 190).encode(ap_heartbeat()), link.local_address)
+            await until(lambda: link.stats.before_lock == 1)
+            radio.sendto(MavCodec(1, 158).encode(ds), link.local_address)
+            await until(lambda: len(got) == 1)
+            assert link.peer == radio.getsockname()
+            rebooted.sendto(MavCodec(1, 158).encode(ds), link.local_address)
+            await until(lambda: link.stats.stray == 1)  # while the radio talks, nobody takes over
+            await asyncio.sleep(0.3)  # silent longer than relock_after_s
+            gcs.sendto(MavCodec(255, 190).encode(ap_heartbeat()), link.local_address)
+            await until(lambda: link.stats.before_lock == 2)  # still not a heartbeat's
+            rebooted.sendto(MavCodec(1, 158).encode(ds), link.local_address)
+            await until(lambda: link.peer == rebooted.getsockname() and len(got) == 2)
+        finally:
+            link.close()
+            for sock in (gcs, radio, rebooted):
+                sock.close()
+
+    run(main())
+
+
 def test_udpin_port_in_use_is_a_one_line_error() -> None:
     async def main() -> None:
         s = udp_socket()

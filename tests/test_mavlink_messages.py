@@ -322,6 +322,39 @@ def test_filter_positions_nan_jump_reset() -> None:
     assert f.rejections == {"position not finite": 2, "position jump": 2}
 
 
+def test_filter_drops_duplicate_and_late_samples_and_passes_a_reboot() -> None:
+    """Found by fuzzing the service (2026-12-25): one range 150 ms late restarted a converged track
+    (time went backwards), 200 copies of one range were all used (the error 0.2 -> 11 m, the sigma
+    shrinking), and one position 120 ms late cleared the pose history as a reboot. A stamp equal to
+    the last is a duplicate, one up to OUT_OF_ORDER_S before it is late: both dropped, counted.
+    Further back is a reboot: the range goes on (the tracker restarts), the position resets."""
+    f = m.MessageFilter()
+    assert isinstance(f.classify(ds(1000, t_ms=5000)), m.RangeEvent)
+    assert f.classify(ds(1000, t_ms=5000)).reason == "range duplicate"
+    assert f.classify(ds(1200, t_ms=5000)).reason == "range duplicate"  # same instant, another reading
+    assert f.classify(ds(1000, t_ms=4850)).reason == "range out of order"
+    assert isinstance(f.classify(ds(1000, t_ms=5100)), m.RangeEvent)
+    assert isinstance(f.classify(ds(1000, t_ms=3000)), m.RangeEvent)  # 2.1 s back: the radio rebooted
+    assert isinstance(f.classify(lpn(5000, 0.0)), m.PositionEvent)
+    assert f.classify(lpn(5000, 0.0)).reason == "position duplicate"
+    assert f.classify(lpn(4880, 0.0)).reason == "position out of order"
+    assert f.classify(lpn(5100, 0.5)).reset is False  # the history was not cleared
+    assert f.classify(lpn(3000, 0.0)).reset is True  # 2.1 s back: the autopilot rebooted
+    assert f.rejections == {"range duplicate": 2, "range out of order": 1, "position duplicate": 1,
+                            "position out of order": 1}
+
+
+def test_a_position_stamped_far_ahead_gets_no_far_jump() -> None:
+    """Fuzzing: a position 30 km off stamped 1000 s ahead passed the jump check (5 m + 40 m/s x
+    1000 s) and latched a geofence hold; the allowance's dt is capped at MAX_JUMP_DT_S (60 s), and
+    a real gap within it is still allowed its distance."""
+    f = m.MessageFilter()
+    f.classify(lpn(5000, 0.0))
+    assert f.classify(lpn(1_005_000, 30_000.0)).reason == "position jump"
+    assert f.classify(lpn(5100, 1.0)).reset is False
+    assert isinstance(f.classify(lpn(27_700, 130.0)), m.PositionEvent)  # 22.6 s, 129 m: a real gap
+
+
 ALL_TYPES = sorted(mavlink2.mavlink_map.values(), key=lambda c: c.id)
 
 

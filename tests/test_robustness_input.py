@@ -561,17 +561,19 @@ def run_fuzz(examples: int, shrink: bool = True) -> list[dict[str, int]]:
 # caught in the full suite but not when this file ran alone. 150 catch both mutants either way.
 MUTANT_EXAMPLES = 150
 # The shares of examples whose mutations reach the localiser and the streamer move with that too:
-# 0.32-0.36 and 0.48-0.51 measured (2026-12-22). A fuzz that only exercised the framing and the
-# filter would reach neither; the bounds keep a margin below what was measured.
-REACH_LOCALISER, REACH_STREAMER = 0.25, 0.40
+# 0.32-0.36 and 0.48-0.51 measured (2026-12-22); 0.35 and 0.37 since the filter drops a position
+# stamped up to 1 s before the last one (2026-12-25: it was taken for a reboot, whose reset made
+# setpoints too). A fuzz that only exercised the framing and the filter would reach neither; the
+# bounds keep a margin below what was measured.
+REACH_LOCALISER, REACH_STREAMER = 0.25, 0.30
 
 
 def test_fuzz_codec_filter_and_service_handler() -> None:
     """Mutated frames through the codec and the service's own handler (filter, pose history,
     supervisor, localiser, streamer): nothing raises inside, nothing non-finite is streamed; and the
     mutations do reach the far end: in a third of the examples a mutated range gets to the localiser,
-    and in half a setpoint leaves the streamer (else the fuzz would only exercise the framing and the
-    filter; REACH_LOCALISER, REACH_STREAMER)."""
+    and in over a third a setpoint leaves the streamer (else the fuzz would only exercise the framing
+    and the filter; REACH_LOCALISER, REACH_STREAMER)."""
     stats = run_fuzz(300)
     reach_localiser = sum(s["localiser"] > 0 for s in stats) / len(stats)
     reach_streamer = sum(s["setpoints"] > 0 for s in stats) / len(stats)

@@ -30,8 +30,9 @@ is dispatched; afterwards datagrams from any other address are dropped undecoded
 (stats.stray) and replies go only to the locked peer. A stray sender never takes over; if
 relock_after_s is set, a new autopilot heartbeat from another address is accepted once
 the locked peer has been silent that long (for autopilots that change port on reboot).
-With expect_system=None (a ranging radio that sends no autopilot heartbeat) the lock
-goes to the first sender whose datagram holds any valid message.
+A link given `lock_on` (a ranging radio's own link, which sends no autopilot heartbeat) locks on
+the first datagram holding a message it accepts instead (the radio's DISTANCE_SENSOR: a ground
+station's heartbeat reaching the port first must not take it); with neither, on any valid message.
 """
 
 from __future__ import annotations
@@ -211,6 +212,7 @@ class MavlinkLink:
         expect_system: int | None = 1,
         name: str = "autopilot",
         relock_after_s: float | None = None,
+        lock_on: Callable[[Any], bool] | None = None,
         inbox_max: int = INBOX_MAX,
         inbox_max_bytes: int = INBOX_MAX_BYTES,
         inbox_hard_max: int = INBOX_HARD_MAX,
@@ -224,6 +226,7 @@ class MavlinkLink:
         self.expect_system = expect_system
         self.name = name
         self.relock_after_s = relock_after_s
+        self.lock_on = lock_on
         self._stats = LinkStats(bad=codec.stats.bad, first_bad=codec.stats.first_bad)
         self._drops_logged = 0  # reasons in codec.stats.first_bad already logged
         self.last_heartbeat_time: float | None = None  # monotonic, autopilot heartbeat
@@ -418,6 +421,8 @@ class MavlinkLink:
         return self.relock_after_s is not None and time.monotonic() - self._peer_time > self.relock_after_s
 
     def _locking(self, msgs: list[Any]) -> bool:
+        if self.lock_on is not None:
+            return any(self.lock_on(m) for m in msgs)
         if self.expect_system is None:
             return bool(msgs)
         return any(self._is_autopilot_heartbeat(m) for m in msgs)

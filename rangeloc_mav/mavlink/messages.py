@@ -45,6 +45,11 @@ class RangeSource:
     component_id: int = 158
     sensor_id: int = 7
 
+    def sent(self, msg: Any) -> bool:
+        """This source's DISTANCE_SENSOR (any sensor id of its component): what locks a radio's link."""
+        return (msg.get_type() == "DISTANCE_SENSOR"
+                and (msg.get_srcSystem(), msg.get_srcComponent()) == (self.system_id, self.component_id))
+
     @property
     def label(self) -> str:
         return f"sys{self.system_id}/comp{self.component_id}/id{self.sensor_id}"
@@ -517,14 +522,25 @@ Event = RangeEvent | PositionEvent | StatusEvent | CommandAckEvent | StatusTextE
 _AUTOPILOT_TYPES = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "COMMAND_ACK", "STATUSTEXT"})
 
 
+OUT_OF_ORDER_S = 1.0  # s a stamp may go back and be a late datagram, not a reboot
+# s of motion at max_speed_m_s a position jump is allowed at most: a recorded ArduPilot flight has a
+# 22.6 s gap in its positions (128 m flown), a stamp 1000 s ahead is not a gap
+MAX_JUMP_DT_S = 60.0
+
+
 @dataclass
 class MessageFilter:
     """Classify decoded messages against the configured ids; count everything by reason.
 
     Position jumps: a sample further than max_position_jump_m + max_speed_m_s * dt from the
-    last accepted one is rejected ("position jump"). After jump_reset_after consecutive
-    rejections the autopilot evidently moved its origin (EKF reset): the sample is accepted
-    with reset=True. Time going backwards (reboot) also gives reset=True.
+    last accepted one is rejected ("position jump"), dt capped at MAX_JUMP_DT_S (a sample stamped
+    far ahead is not allowed a far jump). After jump_reset_after consecutive rejections the
+    autopilot evidently moved its origin (EKF reset): the sample is accepted with reset=True.
+
+    Time, per stream (positions; ranges): a sample stamped as the last one is a duplicate (a router
+    with two paths, a resend) and one stamped up to OUT_OF_ORDER_S before it arrived out of order:
+    both are rejected and counted. One from further back is an autopilot or radio reboot: positions
+    are accepted with reset=True, ranges passed on (the tracker restarts on time going back).
     """
 
     autopilot_system: int = 1
@@ -541,6 +557,7 @@ class MessageFilter:
     rejections: Counter[str] = field(default_factory=Counter)
     ignored: Counter[str] = field(default_factory=Counter)
     _last_position: PositionSample | None = field(default=None, init=False, repr=False)
+    _last_range_time: float | None = field(default=None, init=False, repr=False)
     _jumps_in_a_row: int = field(default=0, init=False, repr=False)
 
     def classify(self, msg: Any) -> Event:
@@ -590,6 +607,10 @@ class MessageFilter:
         r = range_from_distance_sensor(msg, self.range_source, self.default_sigma_m,
                                        use_covariance=self.use_covariance)
         if isinstance(r, RangeMeasurement):
+            late = _out_of_order(r.time_s, self._last_range_time)
+            if late is not None:
+                return Rejected(f"range {late}", "DISTANCE_SENSOR")
+            self._last_range_time = r.time_s
             return RangeEvent(r)
         return Rejected(r.reason, "DISTANCE_SENSOR")
 
@@ -598,10 +619,13 @@ class MessageFilter:
         if s is None:
             return Rejected("position not finite", "LOCAL_POSITION_NED")
         last = self._last_position
-        if last is None or s.time_s < last.time_s:
+        late = _out_of_order(s.time_s, last.time_s if last is not None else None)
+        if late is not None:
+            return Rejected(f"position {late}", "LOCAL_POSITION_NED")
+        if last is None or s.time_s < last.time_s:  # the first, or a reboot
             self._accept(s)
             return PositionEvent(s, reset=last is not None)
-        dt = s.time_s - last.time_s
+        dt = min(s.time_s - last.time_s, MAX_JUMP_DT_S)
         jump = math.dist((s.north, s.east, s.down), (last.north, last.east, last.down))
         if jump > self.max_position_jump_m + self.max_speed_m_s * dt:
             self._jumps_in_a_row += 1
@@ -615,3 +639,13 @@ class MessageFilter:
     def _accept(self, s: PositionSample) -> None:
         self._last_position = s
         self._jumps_in_a_row = 0
+
+
+def _out_of_order(time_s: float, last_s: float | None) -> str | None:
+    """'duplicate' for a stamp equal to the last, 'out of order' for one up to OUT_OF_ORDER_S
+    before it, else None (later, or so much earlier that the sender rebooted)."""
+    if last_s is None or time_s > last_s:
+        return None
+    if time_s == last_s:
+        return "duplicate"
+    return "out of order" if last_s - time_s <= OUT_OF_ORDER_S else None

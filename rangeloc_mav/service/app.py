@@ -71,9 +71,6 @@ MESSAGE_RATES: dict[int, float] = {
 }
 HEARTBEAT_PERIOD_S = 1.0  # our own HEARTBEAT (vehicle clock)
 REQUEST_RETRY_S = 5.0  # re-request rates while no position arrives
-# A time_boot_ms this far behind the last one is an autopilot reboot (in SITL, for the service
-# clock), not messages that arrived out of order.
-REBOOT_BACKSTEP_S = 1.0
 TICK_PERIOD_S = 0.05  # supervisor timeouts are checked this often (vehicle clock)
 STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
 FAMILY_CODES = {family: code for code, family in enumerate(get_args(Family))}  # RL_CMD `family`
@@ -182,7 +179,7 @@ class Service:
         (time_scale K != 1): the autopilot's last time_boot_ms plus K x the wall time since it, so
         the clock follows a stub that falls behind its nominal speed-up under load (data would
         otherwise look stale) and still advances when the link is silent (link loss is noticed).
-        An autopilot reboot (time_boot_ms back by more than REBOOT_BACKSTEP_S) does not set it back:
+        An autopilot reboot (time_boot_ms back by more than mm.OUT_OF_ORDER_S) does not set it back:
         it goes on from where it was."""
         wall = time.monotonic()
         scale = self.config.time_scale
@@ -222,6 +219,10 @@ class Service:
                 with_baud(cfg.range_link.url, cfg.range_link.baud),
                 MavCodec(*own, LinkSigning(signing, link_id=1) if signing else None),
                 self._on_message, self.tlog, LINK_RANGE, expect_system=None, name="range",
+                # the radio's own ranges lock it (not a stray heartbeat), and a radio that restarts
+                # on another port takes it back once the old one has been silent for link_timeout
+                lock_on=self.filter.range_source.sent,
+                relock_after_s=cfg.safety.link_timeout / cfg.time_scale,
             )
         try:
             await self.link.open()
@@ -369,7 +370,7 @@ class Service:
             ms = getattr(msg, "time_boot_ms", None)
             if isinstance(ms, int):
                 boot_s = ms / 1000.0
-                if self._boot_s is not None and boot_s < self._boot_s - REBOOT_BACKSTEP_S:
+                if self._boot_s is not None and boot_s < self._boot_s - mm.OUT_OF_ORDER_S:
                     # the autopilot rebooted: its clock starts again near 0, the service clock goes on
                     # from now, so that what was stored before reads old (stale), not in the future
                     self._boot_offset = self.now() - boot_s
