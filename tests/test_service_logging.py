@@ -221,3 +221,33 @@ def test_replay_truth_takes_the_stubs_truth_file_on_the_tlogs_clock(
         # the time alignment: the observer interpolated from the tlog at each range's time_boot_ms
         # lies on the stub's true vehicle track (a 1 s offset would be ~8 m at the demo's speed)
         assert tr["observer_mismatch_max_m"] < 1.0, tr
+
+
+def test_vehicle_text_cannot_flood_the_log(caplog: pytest.LogCaptureFixture) -> None:
+    """Found by fuzzing (2026-12-25): every STATUSTEXT and COMMAND_ACK was a log line, so 17,150
+    STATUSTEXT in 4 s made 17,162 lines. The service's handler now lets 20 a second of vehicle time
+    through, counts the rest (`vehicle_lines_suppressed` in the summary) and says how many it left out
+    with the next line it lets through."""
+    import logging
+
+    from rangeloc_mav.config import AppConfig, from_mapping
+    from rangeloc_mav.mavlink.codec import MavCodec
+    from rangeloc_mav.service.app import Service
+
+    # time_scale != 1: the service clock follows the autopilot's time_boot_ms (on a vehicle it is
+    # the monotonic clock), so the 3 s below are 3 s whatever this machine's speed
+    cfg = from_mapping(AppConfig, {"logging": {"tlog_dir": None}, "link": {"url": "udpin:127.0.0.1:9"},
+                                   "time_scale": 2.0})
+    svc = Service(cfg, install_signals=False)
+    ap, codec = mavlink2.MAVLink(None, 1, 1), MavCodec(1, 191)
+    with caplog.at_level(logging.INFO, logger="rangeloc_mav.service"):
+        for k in range(3000):  # 1,000 a second for 3 s of vehicle time, stamped by an ATTITUDE each
+            for frame in (mavlink2.MAVLink_attitude_message(k, 0.0, 0.0, 0.0, 0, 0, 0),
+                          mavlink2.MAVLink_statustext_message(6, f"line {k}".encode())):
+                for msg in codec.decode(bytes(frame.pack(ap))):
+                    svc._on_message(msg, None)  # type: ignore[arg-type]
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("vehicle: line")]
+    assert 40 <= len(said) <= 80, len(said)  # 20 a second
+    assert svc.summary()["vehicle_lines_suppressed"] == 3000 - len(said)
+    assert any("left out before this one" in line for line in said)
+    assert said[0] == "vehicle: line 0"

@@ -58,6 +58,32 @@ from rangeloc_mav.service.systemd import HealthPolicy, SystemdNotifier, Watchdog
 
 log = logging.getLogger("rangeloc_mav.service")
 
+
+class RateLimitedLog:
+    """At most `burst` lines per `window_s` of vehicle time from what the vehicle says (STATUSTEXT,
+    COMMAND_ACK): a vehicle, or a sender that is not one, cannot flood the journal. What is left out
+    is counted, and said with the next line let through. Every message is in the tlog anyway."""
+
+    def __init__(self, logger: logging.Logger, burst: int = 20, window_s: float = 1.0) -> None:
+        self.logger, self.burst, self.window_s = logger, burst, window_s
+        self._window_start = -math.inf
+        self._in_window = 0
+        self.suppressed = 0  # in all
+        self._unsaid = 0  # since the last line let through
+
+    def info(self, now: float, fmt: str, *args: object) -> None:
+        if now - self._window_start >= self.window_s or now < self._window_start:
+            self._window_start, self._in_window = now, 0
+        if self._in_window >= self.burst:
+            self.suppressed += 1
+            self._unsaid += 1
+            return
+        self._in_window += 1
+        if self._unsaid:
+            fmt, args = fmt + " (%d vehicle lines left out before this one)", (*args, self._unsaid)
+            self._unsaid = 0
+        self.logger.info(fmt, *args)
+
 # What the service asks for on its own link (Hz of vehicle time). ArduPilot sends nothing unasked;
 # PX4's defaults are overridden for this link only. HEARTBEAT faster than 1 Hz lets a mode change
 # be seen within 0.5 s where the autopilot honours it.
@@ -137,6 +163,7 @@ class Service:
         self.link: VehicleLink | None = None
         self.range_link: MavlinkLink | None = None
         self.flavour: str | None = None if config.autopilot.flavour == "auto" else config.autopilot.flavour
+        self._vehicle_log = RateLimitedLog(log)  # STATUSTEXT and COMMAND_ACK lines
         self.yaw: float | None = None
         self.ranges_accepted = 0
         self.ranges_rejected: Counter[str] = Counter()
@@ -330,6 +357,7 @@ class Service:
             "commands_sent": dict(self.commands_sent),
             "messages_rejected": dict(self.filter.rejections),
             "handler_errors": self.handler_errors,
+            "vehicle_lines_suppressed": self._vehicle_log.suppressed,
             "dropped_frames": sum(s["send_dropped"] + sum(s["bad"].values()) for s in links.values()),
             "links": links,
             "tlog": str(self.tlog.path) if self.tlog is not None and self.tlog.path else None,
@@ -391,9 +419,9 @@ class Service:
         elif isinstance(ev, mm.StatusEvent):
             self._on_status(ev.status, now)
         elif isinstance(ev, mm.CommandAckEvent):
-            log.info("COMMAND_ACK %d result %d", ev.command, ev.result)
+            self._vehicle_log.info(now, "COMMAND_ACK %d result %d", ev.command, ev.result)
         elif isinstance(ev, mm.StatusTextEvent):
-            log.info("vehicle: %s", ev.text)
+            self._vehicle_log.info(now, "vehicle: %s", ev.text)
         elif isinstance(ev, mm.Ignored):
             if ev.msg_type == "ATTITUDE" and math.isfinite(msg.yaw):
                 self.yaw = float(msg.yaw)
