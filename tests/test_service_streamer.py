@@ -399,3 +399,31 @@ def test_an_autopilot_reboot_does_not_set_the_sitl_service_clock_back() -> None:
     assert clocks[1] == pytest.approx(100.0, abs=0.5)
     assert clocks[2] == pytest.approx(clocks[1], abs=0.5)  # goes on from where it was
     assert clocks[4] - clocks[2] == pytest.approx(2.0, abs=0.5)  # then at the rebooted clock's rate
+
+
+def test_a_stamp_far_ahead_does_not_move_the_sitl_service_clock() -> None:
+    """Found by fuzzing (2026-12-25): with time_scale != 1 the service clock follows time_boot_ms, and
+    one ATTITUDE stamped 2**32-1 ms set it 49 days on (link lost, a latched failsafe). A stamp more
+    than CLOCK_LEAD_MAX_S ahead of the clock is left out of it; the next good stamps go on."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from rangeloc_mav.mavlink.codec import MavCodec
+
+    cfg = from_mapping(AppConfig, {"logging": {"tlog_dir": None}, "link": {"url": "udpin:127.0.0.1:9"},
+                                   "time_scale": 1.5})
+    ap, dec = mavlink2.MAVLink(None, 1, 1), MavCodec(1, 191)
+
+    def attitude(ms: int) -> Any:
+        return dec.decode(bytes(mavlink2.MAVLink_attitude_message(ms, 0.0, 0.0, 0.0, 0, 0, 0).pack(ap)))[0]
+
+    async def main() -> list[float]:
+        svc = Service(cfg, install_signals=False)
+        clocks = []
+        for ms in (5_000, 5_100, (1 << 32) - 1, 5_200, 5_300):
+            svc._handle(attitude(ms))
+            clocks.append(svc.now())
+        return clocks
+
+    clocks = asyncio.run(main())
+    assert all(c < 6.0 for c in clocks), clocks
+    assert clocks[4] == pytest.approx(5.3, abs=0.2), clocks

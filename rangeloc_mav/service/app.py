@@ -97,6 +97,7 @@ MESSAGE_RATES: dict[int, float] = {
 }
 HEARTBEAT_PERIOD_S = 1.0  # our own HEARTBEAT (vehicle clock)
 REQUEST_RETRY_S = 5.0  # re-request rates while no position arrives
+CLOCK_LEAD_MAX_S = 10.0  # s of vehicle time a SITL stamp may lead the service clock (_clock_jumps_ahead)
 TICK_PERIOD_S = 0.05  # supervisor timeouts are checked this often (vehicle clock)
 STATS_PERIOD_S = 30.0  # a counters log line this often (vehicle clock)
 FAMILY_CODES = {family: code for code, family in enumerate(get_args(Family))}  # RL_CMD `family`
@@ -392,11 +393,17 @@ class Service:
             if self.handler_errors == 1 or self.handler_errors % 1000 == 0:
                 log.exception("handler failed on %s (%d so far)", msg.get_type(), self.handler_errors)
 
+    def _clock_jumps_ahead(self, boot_s: float) -> bool:
+        """SITL: a time_boot_ms further ahead of the service clock than CLOCK_LEAD_MAX_S is not the
+        stub's clock (it runs at most at its nominal speed-up) but a bad stamp: one such message
+        set the clock 49 days on and latched a link-loss failsafe (found by fuzzing)."""
+        return self._vehicle_time is not None and boot_s + self._boot_offset - self.now() > CLOCK_LEAD_MAX_S
+
     def _handle(self, msg: Any) -> None:
         if self.config.time_scale != 1.0 and msg.get_srcSystem() == self.config.autopilot.system_id \
                 and msg.get_srcComponent() == self.config.autopilot.component_id:
             ms = getattr(msg, "time_boot_ms", None)
-            if isinstance(ms, int):
+            if isinstance(ms, int) and not self._clock_jumps_ahead(ms / 1000.0):
                 boot_s = ms / 1000.0
                 if self._boot_s is not None and boot_s < self._boot_s - mm.OUT_OF_ORDER_S:
                     # the autopilot rebooted: its clock starts again near 0, the service clock goes on
