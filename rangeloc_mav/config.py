@@ -215,9 +215,9 @@ class InitConfig:
 
     mode: Literal["prior", "ring"] = "ring"  # prior: from position +- position_sigma; ring: ranges alone
     position: tuple[float, float] | None = None  # m, NED; required for prior (the scenario may supply it)
-    position_sigma: float = 10.0  # m, 1-sigma per axis
+    position_sigma: float = 10.0  # m, 1-sigma per axis, 0.001..1e5
     velocity: tuple[float, float] = (0.0, 0.0)  # m/s
-    velocity_sigma: float = 2.0  # m/s, 1-sigma per axis
+    velocity_sigma: float = 2.0  # m/s, 1-sigma per axis, 0.001..1000
     ring_hypotheses: int = 24  # angles around the first range ring (each x the velocity split)
     ring_prune_weight: float = 1e-4  # hypotheses below this normalised weight are dropped
     ring_collapse_weight: float = 0.99  # weight near the best hypothesis to collapse (and path, sigma rules)
@@ -250,13 +250,13 @@ class EstimatorConfig:
     """The range-only EKF (constant-velocity target, white-noise acceleration)."""
 
     q: float = 0.05  # m^2/s^3, target acceleration noise at its worst (a q/10 model runs too: model_set.py)
-    sigma_r: float = 1.0  # m, range noise prior when the message carries none (learned online)
+    sigma_r: float = 1.0  # m, range noise prior when the message carries none (learned online), 0.001..1000
     gate_probability: float = 0.9999  # chi-square(1) quantile for the NIS gate
     max_consecutive_rejections: int = 20  # then the filter, not the sensor, is wrong: re-initialise
     converged_radius: float = 3.0  # m, position 1-sigma below which tracking is trustworthy
     max_position_sigma: float = 1.0e4  # m, above this the covariance has exploded
     min_range: float = 0.0  # m, sensor limits (readings outside are not measurements)
-    max_range: float = 1.0e4  # m
+    max_range: float = 1.0e4  # m (.inf: no upper limit)
     max_predict_gap: float = 30.0  # s, a longer gap between ranges re-initialises
     second_order: bool = True  # range curvature terms in the update and gate (matter only while P is wide)
     iterations: int = 1  # Gauss-Newton passes of the range update (1 = EKF, > 1 = iterated EKF)
@@ -270,7 +270,7 @@ class EstimatorConfig:
     widen_min_track: float = 10.0  # s converged before the NIS window for the monitor to widen, not restart
     range_geometry: Literal["slant", "horizontal"] = "slant"  # slant: a radio's 3-D range; horizontal: plane
     target_altitude: float = 0.0  # m above the local origin (home) of the target; ranges are slant ranges
-    target_altitude_sigma: float = 2.0  # m, 1-sigma of target_altitude (terrain, antenna); folded into R
+    target_altitude_sigma: float = 2.0  # m (<= 1000), 1-sigma of target_altitude (terrain, antenna); in R
     init: InitConfig = field(default_factory=InitConfig)
 
     # Not configuration (issue 16): what a user knows of the sensor and the target stays (the noise
@@ -318,9 +318,9 @@ class GuidanceConfig:
     """Which heading law flies and its limits."""
 
     strategy: StrategyName = "plan"  # plan: docs/guidance.md; analytic: the paper's law; band: docs/band.md
-    speed: float = 8.0  # m/s, commanded ground speed (the law wants V_max, Lemma 2)
-    max_turn_rate: float = 0.5  # rad/s
-    period: float = 0.1  # s, nominal guidance period: target_step = v_target * min(range interval, period)
+    speed: float = 8.0  # m/s, commanded ground speed, <= 100 (the law wants V_max, Lemma 2)
+    max_turn_rate: float = 0.5  # rad/s (.inf: no turn limit)
+    period: float = 0.1  # s, nominal guidance period (<= 10): target_step = v_target * min(interval, period)
     orbit_radius: float = 30.0  # m, strategy orbit, and the circle plan tracks on inside the band
     standoff_min: float = 15.0  # m, band strategy: inner edge of the range band
     range_max: float = 40.0  # m, band strategy: outer edge of the range band
@@ -470,8 +470,8 @@ class EngagementConfig:
 class SafetyConfig:
     """Rules that stop commanding."""
 
-    geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds
-    min_standoff: float = 5.0  # m (3-D) from the target, by the estimate and the measured range (clearance)
+    geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds (.inf: none)
+    min_standoff: float = 5.0  # m (3-D, <= 1000) from the target, by the estimate and the measured range
     max_data_age: float = 1.0  # s, position or range data older than this stops commanding
     link_timeout: float = 3.0  # s without an autopilot HEARTBEAT = link lost
 

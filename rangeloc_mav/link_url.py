@@ -82,9 +82,12 @@ def _host_port(rest: str, url: str, default_host: str | None) -> tuple[str, int]
 
 
 def with_baud(url: str, baud: int) -> str:
-    """A serial device without its own ,BAUD gets the configured one (link.baud)."""
+    """A serial device without its own baud rate (/dev/ttyX, serial:/dev/ttyX) gets the configured
+    one (link.baud)."""
     if url.startswith("/") and "," not in url:
         return f"{url},{baud}"
+    if url.startswith("serial:") and ":" not in url.removeprefix("serial:").removeprefix("//"):
+        return f"{url}:{baud}"
     return url
 
 

@@ -288,15 +288,25 @@ def scenario_from_mapping(data: dict[str, Any], name: str = "") -> Scenario:
     return _build(Scenario, data, "")
 
 
+MAX_SCENARIO_BYTES = 1 << 20  # a scenario is a few KiB (as rangeloc_mav's config files; sim stays apart)
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario YAML file; errors name the file and the dotted key."""
     p = Path(path)
     try:
-        text = p.read_text()
+        with open(p, "rb") as f:
+            raw = f.read(MAX_SCENARIO_BYTES + 1)
     except OSError as exc:
         raise ScenarioError("", f"cannot read scenario {p}: {exc.strerror}") from None
+    if len(raw) > MAX_SCENARIO_BYTES:
+        raise ScenarioError("", f"{p} is over {MAX_SCENARIO_BYTES // 1024} KiB: not a scenario file")
     try:
-        data = yaml.safe_load(text)
+        data = yaml.safe_load(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError("", f"{p} is not UTF-8 text (byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise ScenarioError("", f"{p} is not valid YAML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError("", f"{p} is nested too deeply to be a scenario") from None
     return scenario_from_mapping({} if data is None else data, name=p.stem)

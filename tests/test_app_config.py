@@ -75,6 +75,7 @@ def test_own_and_range_ids_follow_the_vehicle() -> None:
         ({"safety": {"min_standoff": 1e300}}, "safety.min_standoff"),
         ({"guidance": {"orbit_radius": math.inf}}, "guidance.orbit_radius"),
         ({"link": {"url": "/dev/ttyS0", "baud": 12345}}, "link.baud"),  # failed at start before
+        ({"link": {"url": "serial:/dev/ttyS0", "baud": 12345}}, "link.baud"),  # was ignored there
         ({"range_link": {"url": "/dev/ttyS1", "baud": 10**30}}, "range_link.baud"),
         ({"link": {"url": "udpin:127.0.0.1\0:14590"}}, "link.url"),
         ({"link": {"url": "udpout:" + "a" * 64 + ".example:14590"}}, "link.url"),

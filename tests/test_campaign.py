@@ -68,6 +68,10 @@ def test_the_example_spec_is_packaged_and_valid() -> None:
     ({"estimator": {"init": 3}}, "estimator.init"),
     ({"guidance": {"speed": 8}}, "guidance.speed"),
     ({"guidance": {"period": -1}}, "guidance.period"),
+    # both ends of a drawn range make a valid configuration (a review: only the low end was checked,
+    # so a draw above 100 m/s failed later naming guidance.speed, a key the file does not have)
+    ({"vehicle": {"speed": [20, 150]}}, "vehicle.speed[1]"),
+    ({"sensor": {"sigma": [0.5, 2000]}}, "sensor.sigma[1]"),
 ])  # fmt: skip
 def test_spec_errors_name_the_dotted_key(data: dict[str, Any], key: str) -> None:
     with pytest.raises(ConfigError) as err:

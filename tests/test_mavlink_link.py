@@ -219,7 +219,8 @@ def test_range_link_without_autopilot_heartbeat_locks_on_first_valid_sender(
         run(main())
 
 
-def test_range_link_locks_on_the_radio_not_a_stray_heartbeat_and_relocks_after_silence() -> None:
+def test_range_link_locks_on_the_radio_not_a_stray_heartbeat_and_relocks_after_silence(
+        caplog: pytest.LogCaptureFixture) -> None:
     """Found by fuzzing (2026-12-25): one ground-station HEARTBEAT reaching the radio's port first
     took the range link for good (the radio's ranges then counted as stray: no range, no guidance),
     and a radio that restarted on another port never got it back. With the service's lock_on (the
@@ -251,7 +252,12 @@ def test_range_link_locks_on_the_radio_not_a_stray_heartbeat_and_relocks_after_s
             for sock in (gcs, radio, rebooted):
                 sock.close()
 
-    run(main())
+    with caplog.at_level(logging.WARNING, logger="rangeloc_mav"):
+        run(main())
+    # what did not lock it is said once, with its ids (a radio configured with the wrong ids would
+    # otherwise leave no trace: its datagrams are neither dispatched nor in the tlog)
+    said = [r.getMessage() for r in caplog.records if "is not the sender it waits for" in r.getMessage()]
+    assert len(said) == 1 and "HEARTBEAT from 255/190" in said[0], said
 
 
 def test_udpin_port_in_use_is_a_one_line_error() -> None:

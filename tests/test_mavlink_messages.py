@@ -318,8 +318,9 @@ def test_filter_positions_nan_jump_reset() -> None:
     ev = f.classify(lpn(1500, 502.0))  # third in a row: the origin moved, accept and reset
     assert isinstance(ev, m.PositionEvent) and ev.reset
     assert f.classify(lpn(1600, 502.5)).reset is False
-    assert f.classify(lpn(200, 0.0)).reset is True  # time went back: autopilot reboot
-    assert f.rejections == {"position not finite": 2, "position jump": 2}
+    assert f.classify(lpn(200, 0.0)).reason == "position unconfirmed jump"  # time went back...
+    assert f.classify(lpn(230, 0.0)).reset is True  # ... and stays back: an autopilot reboot
+    assert f.rejections == {"position not finite": 2, "position jump": 2, "position unconfirmed jump": 1}
 
 
 def test_filter_drops_duplicate_and_late_samples_and_passes_a_reboot() -> None:
@@ -327,32 +328,44 @@ def test_filter_drops_duplicate_and_late_samples_and_passes_a_reboot() -> None:
     (time went backwards), 200 copies of one range were all used (the error 0.2 -> 11 m, the sigma
     shrinking), and one position 120 ms late cleared the pose history as a reboot. A stamp equal to
     the last is a duplicate, one up to OUT_OF_ORDER_S before it is late: both dropped, counted.
-    Further back is a reboot: the range goes on (the tracker restarts), the position resets."""
+    Further back is a reboot only once the next sample confirms it (a review: one range 1.5 s
+    stale still restarted the track): the range then goes on (the tracker restarts), the position
+    resets."""
     f = m.MessageFilter()
     assert isinstance(f.classify(ds(1000, t_ms=5000)), m.RangeEvent)
     assert f.classify(ds(1000, t_ms=5000)).reason == "range duplicate"
     assert f.classify(ds(1200, t_ms=5000)).reason == "range duplicate"  # same instant, another reading
     assert f.classify(ds(1000, t_ms=4850)).reason == "range out of order"
     assert isinstance(f.classify(ds(1000, t_ms=5100)), m.RangeEvent)
-    assert isinstance(f.classify(ds(1000, t_ms=3000)), m.RangeEvent)  # 2.1 s back: the radio rebooted
+    assert f.classify(ds(1000, t_ms=3500)).reason == "range unconfirmed jump"  # 1.6 s stale, alone
+    assert isinstance(f.classify(ds(1000, t_ms=5200)), m.RangeEvent)  # the timeline goes on
+    assert f.classify(ds(1000, t_ms=300)).reason == "range unconfirmed jump"  # the radio rebooted...
+    assert isinstance(f.classify(ds(1000, t_ms=400)), m.RangeEvent)  # ... confirmed: passed on
     assert isinstance(f.classify(lpn(5000, 0.0)), m.PositionEvent)
     assert f.classify(lpn(5000, 0.0)).reason == "position duplicate"
     assert f.classify(lpn(4880, 0.0)).reason == "position out of order"
     assert f.classify(lpn(5100, 0.5)).reset is False  # the history was not cleared
-    assert f.classify(lpn(3000, 0.0)).reset is True  # 2.1 s back: the autopilot rebooted
-    assert f.rejections == {"range duplicate": 2, "range out of order": 1, "position duplicate": 1,
-                            "position out of order": 1}
+    assert f.classify(lpn(300, 0.0)).reason == "position unconfirmed jump"  # the autopilot rebooted...
+    assert f.classify(lpn(333, 0.0)).reset is True  # ... confirmed: the pose history starts again
+    assert f.rejections == {"range duplicate": 2, "range out of order": 1, "range unconfirmed jump": 2,
+                            "position duplicate": 1, "position out of order": 1,
+                            "position unconfirmed jump": 1}
 
 
-def test_a_position_stamped_far_ahead_gets_no_far_jump() -> None:
+def test_a_stamp_far_ahead_waits_for_confirmation() -> None:
     """Fuzzing: a position 30 km off stamped 1000 s ahead passed the jump check (5 m + 40 m/s x
-    1000 s) and latched a geofence hold; the allowance's dt is capped at MAX_JUMP_DT_S (60 s), and
-    a real gap within it is still allowed its distance."""
+    1000 s) and latched a geofence hold; and (a review) one stamped 2**32-1 ms at the same place was
+    accepted, so the next real one read as a reboot. A step over MAX_FORWARD_S (60 s) waits for the
+    next sample to confirm it; a real gap within it is still allowed its distance."""
     f = m.MessageFilter()
     f.classify(lpn(5000, 0.0))
-    assert f.classify(lpn(1_005_000, 30_000.0)).reason == "position jump"
+    assert f.classify(lpn(1_005_000, 30_000.0)).reason == "position unconfirmed jump"
+    assert f.classify(lpn((1 << 32) - 1, 0.0)).reason == "position unconfirmed jump"
     assert f.classify(lpn(5100, 1.0)).reset is False
     assert isinstance(f.classify(lpn(27_700, 130.0)), m.PositionEvent)  # 22.6 s, 129 m: a real gap
+    assert f.classify(ds(1000, t_ms=5000)).__class__ is m.RangeEvent
+    assert f.classify(ds(1000, t_ms=(1 << 32) - 1)).reason == "range unconfirmed jump"
+    assert isinstance(f.classify(ds(1000, t_ms=5100)), m.RangeEvent)
 
 
 ALL_TYPES = sorted(mavlink2.mavlink_map.values(), key=lambda c: c.id)

@@ -357,8 +357,10 @@ def test_not_measurements_rejected_with_a_reason_by_the_running_service(tmp_path
             for x in (math.nan, math.inf, -math.inf):
                 ap.send(pack(ap.ap, mavlink2.MAVLink_local_position_ned_message(
                     int(ap.t() * 1000), x, 0.0, -15.0, 0, 0, 0)))
+            # 1 ms after the peer's own position of this instant: the same stamp is a duplicate, which
+            # the filter drops before it would judge the jump
             ap.send(pack(ap.ap, mavlink2.MAVLink_local_position_ned_message(
-                int(ap.t() * 1000), ap.pos[0] + 5000.0, ap.pos[1], ap.pos[2], 0, 0, 0)))
+                int(ap.t() * 1000) + 1, ap.pos[0] + 5000.0, ap.pos[1], ap.pos[2], 0, 0, 0)))
             await asyncio.sleep(0.1)
 
     async def main() -> None:

@@ -108,3 +108,13 @@ def test_unknown_key_message(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match="cannot read"):
         load_scenario(tmp_path / "missing.yaml")
     assert isinstance(ScenarioError("a", "b"), ValueError)
+    # a review (2026-12-25): tracebacks before, as the service's config loader had
+    p.write_bytes(b"\xff\xfe target: {}\n")
+    with pytest.raises(ScenarioError, match="not UTF-8"):
+        load_scenario(p)
+    p.write_text("target: " + "[" * 3000 + "]" * 3000 + "\n")
+    with pytest.raises(ScenarioError, match="nested too deeply"):
+        load_scenario(p)
+    p.write_text("#" * (2 << 20))
+    with pytest.raises(ScenarioError, match="not a scenario file"):
+        load_scenario(p)

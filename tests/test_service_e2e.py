@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import subprocess
 import sys
@@ -201,6 +202,17 @@ def test_bad_config_exits_2_naming_the_key(tmp_path: Path, text: str, key: str) 
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and key in lines[0], p.stderr
+
+
+def test_summary_json_to_a_device_or_a_pipe_is_allowed(tmp_path: Path) -> None:
+    """/dev/stdout to a pipe, /dev/null and a FIFO are written as files are (a review: the
+    writability check first refused anything that was not a regular file)."""
+    cfg = tmp_path / "ok.yaml"
+    cfg.write_text("link:\n  url: udpin:127.0.0.1:0\n")
+    p = subprocess.run([sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg),
+                        "--summary-json", "/dev/stdout", "--duration", "0.5"],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0 and json.loads(p.stdout)["state"] == "stopped", (p.returncode, p.stderr)
 
 
 @pytest.mark.parametrize(

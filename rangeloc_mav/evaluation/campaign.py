@@ -229,11 +229,21 @@ def check_spec(spec: CampaignSpec) -> None:
         for key in ("position", "velocity"):
             require(key not in init, f"estimator.init.{key}",
                     "drawn by the simulator from the truth and the sigmas; leave it out")
-    from_mapping(EstimatorConfig, estimator_section(spec, spec.sensor.sigma[0]), "estimator",
-                 expert=True)  # type: ignore[index]
     v = spec.vehicle
-    g = {**spec.guidance, "speed": v.speed[0], "max_turn_rate": v.max_turn_rate[0]}  # type: ignore[index]
-    from_mapping(GuidanceConfig, g, "guidance")
+    for end in (0, 1):  # both ends of each drawn range: every draw must make a valid configuration
+        drawn = {"guidance.speed": f"vehicle.speed[{end}]",
+                 "guidance.max_turn_rate": f"vehicle.max_turn_rate[{end}]"}
+        if "sigma_r" not in spec.estimator:  # else the spec's own estimator.sigma_r
+            drawn["estimator.sigma_r"] = f"sensor.sigma[{end}]"
+        g = {**spec.guidance, "speed": v.speed[end], "max_turn_rate": v.max_turn_rate[end]}  # type: ignore[index]
+        try:
+            from_mapping(EstimatorConfig, estimator_section(spec, spec.sensor.sigma[end]), "estimator",
+                         expert=True)  # type: ignore[index]
+            from_mapping(GuidanceConfig, g, "guidance")
+        except ConfigError as exc:
+            if exc.key not in drawn:
+                raise
+            raise ConfigError(drawn[exc.key], str(exc).split(": ", 1)[-1]) from None
 
 
 def campaign_from_mapping(data: dict[str, Any], name: str = "") -> CampaignSpec:

@@ -227,6 +227,7 @@ class MavlinkLink:
         self.name = name
         self.relock_after_s = relock_after_s
         self.lock_on = lock_on
+        self._lock_refusal_logged = False
         self._stats = LinkStats(bad=codec.stats.bad, first_bad=codec.stats.first_bad)
         self._drops_logged = 0  # reasons in codec.stats.first_bad already logged
         self.last_heartbeat_time: float | None = None  # monotonic, autopilot heartbeat
@@ -390,6 +391,13 @@ class MavlinkLink:
         if self._locks_peer and addr != tr.peer:
             if not self._locking(msgs):
                 self._stats.before_lock += 1
+                if self.lock_on is not None and msgs and not self._lock_refusal_logged:
+                    # a radio with other ids than configured would otherwise leave no trace
+                    self._lock_refusal_logged = True
+                    first = msgs[0]
+                    log.warning("%s link: %s from %d/%d (%s) is not the sender it waits for; counted in "
+                                "before_lock, not used", self.name, first.get_type(), first.get_srcSystem(),
+                                first.get_srcComponent(), addr)
                 return
             if tr.peer is not None:
                 log.warning("%s link: peer %s silent for %.1f s, now %s", self.name, tr.peer,

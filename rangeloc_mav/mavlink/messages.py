@@ -523,9 +523,38 @@ _AUTOPILOT_TYPES = frozenset({"HEARTBEAT", "LOCAL_POSITION_NED", "COMMAND_ACK", 
 
 
 OUT_OF_ORDER_S = 1.0  # s a stamp may go back and be a late datagram, not a reboot
-# s of motion at max_speed_m_s a position jump is allowed at most: a recorded ArduPilot flight has a
-# 22.6 s gap in its positions (128 m flown), a stamp 1000 s ahead is not a gap
-MAX_JUMP_DT_S = 60.0
+# s a stamp may go forward and be a gap (a recorded ArduPilot flight has a 22.6 s gap in its
+# positions, 128 m flown); further is a new timeline or a bad stamp, and waits for confirmation
+MAX_FORWARD_S = 60.0
+CONFIRM_S = 5.0  # s after an unconfirmed jump within which the next sample confirms its timeline
+
+
+@dataclass
+class StampOrder:
+    """The order of one stream's stamps (MessageFilter's time rules): `judge` says what a stamp is."""
+
+    last: float | None = None
+    pending: float | None = None  # an unconfirmed jump's stamp
+
+    def judge(self, time_s: float) -> str:
+        """'next' (in order), 'new timeline' (a jump the previous sample announced), or why it is
+        dropped: 'duplicate', 'out of order', 'unconfirmed jump'."""
+        if self.last is None:
+            self.last = time_s
+            return "next"
+        step = time_s - self.last
+        if 0.0 < step <= MAX_FORWARD_S:
+            self.last, self.pending = time_s, None
+            return "next"
+        if step == 0.0:
+            return "duplicate"
+        if -OUT_OF_ORDER_S <= step < 0.0:
+            return "out of order"
+        if self.pending is not None and 0.0 < time_s - self.pending <= CONFIRM_S:
+            self.last, self.pending = time_s, None
+            return "new timeline"
+        self.pending = time_s
+        return "unconfirmed jump"
 
 
 @dataclass
@@ -533,14 +562,16 @@ class MessageFilter:
     """Classify decoded messages against the configured ids; count everything by reason.
 
     Position jumps: a sample further than max_position_jump_m + max_speed_m_s * dt from the
-    last accepted one is rejected ("position jump"), dt capped at MAX_JUMP_DT_S (a sample stamped
-    far ahead is not allowed a far jump). After jump_reset_after consecutive rejections the
+    last accepted one is rejected ("position jump"). After jump_reset_after consecutive rejections the
     autopilot evidently moved its origin (EKF reset): the sample is accepted with reset=True.
 
-    Time, per stream (positions; ranges): a sample stamped as the last one is a duplicate (a router
-    with two paths, a resend) and one stamped up to OUT_OF_ORDER_S before it arrived out of order:
-    both are rejected and counted. One from further back is an autopilot or radio reboot: positions
-    are accepted with reset=True, ranges passed on (the tracker restarts on time going back).
+    Time, per stream (positions; ranges; StampOrder): a sample stamped as the last one is a
+    duplicate (a router with two paths, a resend) and one stamped up to OUT_OF_ORDER_S before it
+    arrived out of order: both are rejected and counted. A stamp further back, or more than
+    MAX_FORWARD_S ahead, starts a new timeline (an autopilot or radio reboot) only once the next
+    sample confirms it; alone it is a stale or bad datagram ("unconfirmed jump"). A confirmed
+    position is accepted with reset=True, a confirmed range passed on (the tracker restarts on
+    time going back).
     """
 
     autopilot_system: int = 1
@@ -557,7 +588,8 @@ class MessageFilter:
     rejections: Counter[str] = field(default_factory=Counter)
     ignored: Counter[str] = field(default_factory=Counter)
     _last_position: PositionSample | None = field(default=None, init=False, repr=False)
-    _last_range_time: float | None = field(default=None, init=False, repr=False)
+    _range_order: StampOrder = field(default_factory=StampOrder, init=False, repr=False)
+    _position_order: StampOrder = field(default_factory=StampOrder, init=False, repr=False)
     _jumps_in_a_row: int = field(default=0, init=False, repr=False)
 
     def classify(self, msg: Any) -> Event:
@@ -607,10 +639,9 @@ class MessageFilter:
         r = range_from_distance_sensor(msg, self.range_source, self.default_sigma_m,
                                        use_covariance=self.use_covariance)
         if isinstance(r, RangeMeasurement):
-            late = _out_of_order(r.time_s, self._last_range_time)
-            if late is not None:
-                return Rejected(f"range {late}", "DISTANCE_SENSOR")
-            self._last_range_time = r.time_s
+            order = self._range_order.judge(r.time_s)
+            if order not in ("next", "new timeline"):
+                return Rejected(f"range {order}", "DISTANCE_SENSOR")
             return RangeEvent(r)
         return Rejected(r.reason, "DISTANCE_SENSOR")
 
@@ -619,13 +650,13 @@ class MessageFilter:
         if s is None:
             return Rejected("position not finite", "LOCAL_POSITION_NED")
         last = self._last_position
-        late = _out_of_order(s.time_s, last.time_s if last is not None else None)
-        if late is not None:
-            return Rejected(f"position {late}", "LOCAL_POSITION_NED")
-        if last is None or s.time_s < last.time_s:  # the first, or a reboot
+        order = self._position_order.judge(s.time_s)
+        if order not in ("next", "new timeline"):
+            return Rejected(f"position {order}", "LOCAL_POSITION_NED")
+        if last is None or order == "new timeline":  # the first, or a reboot
             self._accept(s)
             return PositionEvent(s, reset=last is not None)
-        dt = min(s.time_s - last.time_s, MAX_JUMP_DT_S)
+        dt = s.time_s - last.time_s
         jump = math.dist((s.north, s.east, s.down), (last.north, last.east, last.down))
         if jump > self.max_position_jump_m + self.max_speed_m_s * dt:
             self._jumps_in_a_row += 1
@@ -640,12 +671,3 @@ class MessageFilter:
         self._last_position = s
         self._jumps_in_a_row = 0
 
-
-def _out_of_order(time_s: float, last_s: float | None) -> str | None:
-    """'duplicate' for a stamp equal to the last, 'out of order' for one up to OUT_OF_ORDER_S
-    before it, else None (later, or so much earlier that the sender rebooted)."""
-    if last_s is None or time_s > last_s:
-        return None
-    if time_s == last_s:
-        return "duplicate"
-    return "out of order" if last_s - time_s <= OUT_OF_ORDER_S else None

@@ -59,8 +59,8 @@ def run(args: argparse.Namespace) -> int:
 def _writable(path: str) -> bool:
     """The summary is written at the end of a run: find out now that it could be, not after."""
     p = Path(path)
-    if p.exists():
-        return p.is_file() and os.access(p, os.W_OK)
+    if p.exists():  # a file, or /dev/stdout, /dev/null, a FIFO
+        return not p.is_dir() and os.access(p, os.W_OK)
     parent = p.parent if str(p.parent) else Path(".")
     return parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)
 
