@@ -207,8 +207,8 @@ def test_bad_config_exits_2_naming_the_key(tmp_path: Path, text: str, key: str) 
 def test_summary_json_to_a_device_or_a_pipe_is_allowed(tmp_path: Path) -> None:
     """/dev/stdout to a pipe, /dev/null and a FIFO are written as files are (a review: the
     writability check first refused anything that was not a regular file)."""
-    cfg = tmp_path / "ok.yaml"
-    cfg.write_text("link:\n  url: udpin:127.0.0.1:0\n")
+    cfg = tmp_path / "ok.yaml"  # its tlog in tmp_path, not in the working directory's tlogs/
+    cfg.write_text(f"link:\n  url: udpin:127.0.0.1:0\nlogging:\n  tlog_dir: {tmp_path / 'tlogs'}\n")
     p = subprocess.run([sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg),
                         "--summary-json", "/dev/stdout", "--duration", "0.5"],
                        capture_output=True, text=True, timeout=30)
@@ -225,7 +225,7 @@ def test_summary_json_to_a_device_or_a_pipe_is_allowed(tmp_path: Path) -> None:
 )
 def test_bad_command_line_exits_2_before_the_run(tmp_path: Path, argv: list[str], needle: str) -> None:
     cfg = tmp_path / "ok.yaml"
-    cfg.write_text("link:\n  url: udpin:127.0.0.1:0\n")
+    cfg.write_text(f"link:\n  url: udpin:127.0.0.1:0\nlogging:\n  tlog_dir: {tmp_path / 'tlogs'}\n")
     p = subprocess.run([sys.executable, "-m", "rangeloc_mav.cli", "run", "--config", str(cfg), *argv],
                        capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and needle in p.stderr, (p.returncode, p.stderr)
