@@ -37,8 +37,8 @@ def _type_name(tp: Any) -> str:
 # The keys where inf is a value with a meaning (YAML .inf); every other number must be finite.
 INFINITE_MEANS = {
     "guidance.max_turn_rate": "no turn limit",
-    "estimator.max_range": "no upper sensor limit",
-    "safety.geofence_radius": "no geofence",
+    "estimator.max_range": "no upper limit",
+    "safety.geofence_radius": "none",
     "estimator.widen_min_track": "always restart, never widen",
     "estimator.max_predict_gap": "never restart for a gap",
 }
@@ -256,7 +256,7 @@ class EstimatorConfig:
     converged_radius: float = 3.0  # m, position 1-sigma below which tracking is trustworthy
     max_position_sigma: float = 1.0e4  # m, above this the covariance has exploded
     min_range: float = 0.0  # m, sensor limits (readings outside are not measurements)
-    max_range: float = 1.0e4  # m (.inf: no upper limit)
+    max_range: float = 1.0e4  # m
     max_predict_gap: float = 30.0  # s, a longer gap between ranges re-initialises
     second_order: bool = True  # range curvature terms in the update and gate (matter only while P is wide)
     iterations: int = 1  # Gauss-Newton passes of the range update (1 = EKF, > 1 = iterated EKF)
@@ -319,7 +319,7 @@ class GuidanceConfig:
 
     strategy: StrategyName = "plan"  # plan: docs/guidance.md; analytic: the paper's law; band: docs/band.md
     speed: float = 8.0  # m/s, commanded ground speed, <= 100 (the law wants V_max, Lemma 2)
-    max_turn_rate: float = 0.5  # rad/s (.inf: no turn limit)
+    max_turn_rate: float = 0.5  # rad/s
     period: float = 0.1  # s, nominal guidance period (<= 10): target_step = v_target * min(interval, period)
     orbit_radius: float = 30.0  # m, strategy orbit, and the circle plan tracks on inside the band
     standoff_min: float = 15.0  # m, band strategy: inner edge of the range band
@@ -470,7 +470,7 @@ class EngagementConfig:
 class SafetyConfig:
     """Rules that stop commanding."""
 
-    geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds (.inf: none)
+    geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds
     min_standoff: float = 5.0  # m (3-D, <= 1000) from the target, by the estimate and the measured range
     max_data_age: float = 1.0  # s, position or range data older than this stops commanding
     link_timeout: float = 3.0  # s without an autopilot HEARTBEAT = link lost

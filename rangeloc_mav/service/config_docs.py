@@ -14,7 +14,7 @@ import re
 import typing
 from typing import Any
 
-from rangeloc_mav.config import AppConfig
+from rangeloc_mav.config import INFINITE_MEANS, AppConfig
 
 
 def _comments(cls: type) -> dict[str, str]:
@@ -64,7 +64,10 @@ def rows(cls: type = AppConfig, prefix: str = "") -> list[tuple[str, str, str, s
             continue
         d = _default(f)
         default = "null" if d is None else (str(d).lower() if isinstance(d, bool) else repr(d))
-        out.append((key, _type(tp), default, notes.get(f.name, "")))
+        note = notes.get(f.name, "")
+        if key in INFINITE_MEANS:  # the one place that says what .inf means (config.py)
+            note = f"{note} (.inf: {INFINITE_MEANS[key]})"
+        out.append((key, _type(tp), default, note))
     return out
 
 
