@@ -41,15 +41,16 @@ def test_an_unwritable_place_is_logged_once_and_never_raises(tmp_path: Path,
     with caplog.at_level(logging.ERROR):
         rec.sync(True)
         rec.sync(True)
-    assert not rec.recorded and len(caplog.records) == 1 and "may auto-engage again" in caplog.text
+    assert not rec.recorded and len(caplog.records) == 1 and "may take the flight back" in caplog.text
 
 
 @pytest.mark.parametrize("tlog_dir", [None, "tlogs"])
-def test_an_auto_engage_service_with_no_place_for_the_record_warns_at_start(
+def test_a_service_with_no_place_for_the_record_warns_at_start(
         tlog_dir: str | None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:
-    """The real Service: with no StateDirectory and no tlog_dir, a restart in the air would engage
-    again, and the user is told so once, at start; with a place for the record, nothing is said."""
+    """The real Service, either policy: with no StateDirectory and no tlog_dir, a restart in the air
+    could take its flight back, and the user is told so once, at start; with a place for the record,
+    nothing is said."""
     from rangeloc_mav.config import AppConfig, from_mapping
     from rangeloc_mav.service.app import Service
 
@@ -61,6 +62,5 @@ def test_an_auto_engage_service_with_no_place_for_the_record_warns_at_start(
         with caplog.at_level(logging.WARNING, logger="rangeloc_mav"):
             svc = Service(cfg, install_signals=False)
         warned = [r for r in caplog.records if "no engaged-flight record" in r.getMessage()]
-        expected = policy == "auto_engage" and tlog_dir is None
-        assert len(warned) == (1 if expected else 0), (policy, tlog_dir, caplog.text)
-        assert (svc.flight_record.path is not None) == (policy == "auto_engage" and tlog_dir is not None)
+        assert len(warned) == (1 if tlog_dir is None else 0), (policy, tlog_dir, caplog.text)
+        assert (svc.flight_record.path is not None) == (tlog_dir is not None)

@@ -130,3 +130,82 @@ def test_a_service_restarted_in_the_air_does_not_take_the_vehicle_back(tmp_path:
     # it had what it would have engaged on: ranges and positions gave estimates for most of the watch
     print(f"service B: {len(estimates)} estimates, no command; modes seen {modes}")
     assert len(estimates) >= 0.5 * WATCH_S * scenario["sensor"]["rate"], len(estimates)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["auto_engage", "wait_for_pilot"])
+def test_a_restarted_service_does_not_pull_px4_out_of_its_offboard_loss_failsafe(
+        tmp_path: Path, policy: str) -> None:
+    """A engages (by itself, or the pilot selects OFFBOARD) and is killed while it commands: PX4
+    (the stub, as measured on PX4 SITL) goes to AUTO_LOITER and keeps OFFBOARD as the mode it means
+    to return to once setpoints resume. B must send none, not even the standby hold offer: on the
+    code before (found by the review of 2026-12-25), B's hold offer took the vehicle back to
+    OFFBOARD and B flew guidance, with either policy (with wait_for_pilot there was no record)."""
+    scenario = yaml.safe_load(RING_START.read_text())
+    scenario["faults"] = []
+    scenario_path = tmp_path / "scenario.yaml"
+    scenario_path.write_text(yaml.safe_dump(scenario))
+    port, gcs_port = demo.free_udp_port(), demo.free_udp_port()
+    cfg = demo.service_config(demo.DEFAULT_CONFIG, scenario, port, SPEEDUP, tmp_path)
+    cfg["engagement"] = {"policy": policy, **({"arm": True} if policy == "auto_engage" else {})}
+    cfg_path = tmp_path / "service.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+
+    gcs = demo.Pilot("px4", SPEEDUP, 15.0)
+    modes: list[tuple[float, str, bool]] = []  # (vehicle s, mode, armed), at each change
+    killed_at: list[float] = []
+
+    async def watch() -> tuple[bool, bool, bool]:
+        loop = asyncio.get_running_loop()
+        await loop.create_datagram_endpoint(lambda: gcs, local_addr=("127.0.0.1", gcs_port))
+
+        async def record() -> None:
+            hb = demo._gcs_heartbeat()
+            while True:
+                gcs.send(hb)
+                if not modes or modes[-1][1:] != (gcs.mode_name, gcs.armed):
+                    modes.append((gcs.vehicle_s or 0.0, gcs.mode_name, gcs.armed))
+                await asyncio.sleep(0.02)
+
+        task = asyncio.create_task(record())
+        try:
+            if policy == "wait_for_pilot":
+                await asyncio.wait_for(gcs.fly(5.0), 60.0)  # the pilot selects OFFBOARD and arms, once
+            engaged = await _until(lambda: gcs.mode_ours and gcs.armed and (gcs.vehicle_s or 0) > 15.0, 60.0)
+            if not engaged:
+                return engaged, False, False
+            services[0].send_signal(signal.SIGKILL)  # a crash, while commanding
+            services[0].wait(5.0)
+            killed_at.append(gcs.vehicle_s or 0.0)
+            failsafe = await _until(lambda: not gcs.mode_ours, 20.0)  # PX4's offboard loss: AUTO_LOITER
+            services.append(await asyncio.to_thread(_start_service, cfg_path, tmp_path / "service-b.log"))
+            start = gcs.vehicle_s or 0.0
+            watched = await _until(lambda: (gcs.vehicle_s or 0.0) - start >= WATCH_S, 80.0)
+            return engaged, failsafe, watched
+        finally:
+            task.cancel()
+            if gcs.transport is not None:
+                gcs.transport.close()
+
+    services = [_start_service(cfg_path, tmp_path / "service-a.log")]
+    tlogs_a = set(tmp_path.glob("*.tlog"))
+    stub = subprocess.Popen(
+        [sys.executable, "-m", "rangeloc_sim.stub", "--scenario", str(scenario_path), "--autopilot", "px4",
+         "--connect", f"udpout:127.0.0.1:{port}", "--connect", f"udpout:127.0.0.1:{gcs_port}",
+         "--speedup", str(SPEEDUP), "--seed", "3"], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    try:
+        engaged, failsafe, watched = asyncio.run(watch())
+    finally:
+        for proc in services:
+            demo.stop_process(proc, demo.STOP_TIMEOUT_S)
+        demo.stop_process(stub, demo.STOP_TIMEOUT_S)
+    log_b = (tmp_path / "service-b.log").read_text() if (tmp_path / "service-b.log").exists() else ""
+    assert engaged, f"service A never engaged: {(tmp_path / 'service-a.log').read_text()[-2000:]}"
+    assert failsafe and watched, f"modes seen {modes}"
+    back = [m for m in modes if m[0] > killed_at[0] + 0.5 and m[1] == "OFFBOARD"]
+    assert back == [], f"service B took the vehicle back to OFFBOARD: modes {modes}"
+    tlog_b = sorted(set(tmp_path.glob("*.tlog")) - tlogs_a, key=lambda p: p.stat().st_mtime)
+    assert tlog_b, "service B wrote no tlog"
+    sent = [r.msg.get_type() for r in read_tlog(tlog_b[-1]) if r.link_number == LINK_SENT]
+    assert "HEARTBEAT" in sent and "SET_POSITION_TARGET_LOCAL_NED" not in sent, sorted(set(sent))
+    assert "engaged by an earlier run and is now in AUTO_LOITER" in log_b

@@ -413,18 +413,23 @@ def test_a_restart_in_the_air_never_auto_engages_the_flight_again(flavour: str) 
     pilot's mode: auto_engage sends nothing, however long it waits, and not after the pilot lands
     and disarms either (ArduPilot SITL, flown: the restarted service asked for GUIDED on the landed
     vehicle, and with `arm: true` would have armed it). The earlier run's engagement counts as this
-    run's. The PX4 hold stream is still offered, so the pilot may select OFFBOARD."""
+    run's, and the vehicle in another mode is latched as a takeover: no PX4 hold offer either,
+    since PX4 returns to OFFBOARD by itself out of its offboard-loss failsafe once setpoints
+    resume (the review of 2026-12-25: the offer took a crashed run's vehicle back). A pilot who
+    selects the mode again (ArduPilot) is flown, as after any takeover."""
     s = make_restarted(arm=True)
     acts: list[object] = []
     for k in range(100):
         acts += feed(s, 0.1 * k, mode_ours=False, flavour=flavour, armed=True)
-    assert s.taken_back and s.flight_engaged
+    assert s.taken_back and s.flight_engaged and s.latched == "pilot"
     assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand | TakeoffCommand)]
-    assert s.state == State.STANDBY
-    assert s.stream == (Stream.HOLD if flavour == "px4" else Stream.NONE)
+    assert (s.state, s.stream) == (State.STANDBY, Stream.NONE)
     piloted = make_restarted(arm=True)  # the same start, and the pilot selects the mode: flown
     feed(piloted, 0.0, mode_ours=False, flavour=flavour, armed=True)
-    feed(piloted, 0.1, mode_ours=True, flavour=flavour, armed=True)
+    for k in range(1, 8):
+        feed(piloted, 0.1 * k, mode_ours=True, flavour=flavour, armed=True)
+        if 0.1 * (k - 1) < RESELECT_CONFIRM_S - 1e-9:
+            assert piloted.stream == Stream.NONE, k
     assert piloted.state == State.INITIALISING and piloted.stream == Stream.GUIDANCE
     feed(s, 10.0, mode_ours=False, flavour=flavour, armed=False)  # landed, disarmed: the record goes
     assert not s.flight_engaged
@@ -465,3 +470,48 @@ def test_a_first_start_auto_engages_a_vehicle_already_flying() -> None:
     for k in range(40):
         acts += feed(s, 0.1 * k, mode_ours=False, armed=True)
     assert not s.taken_back and any(isinstance(a, EngageCommand) for a in acts)
+
+
+@pytest.mark.parametrize("outage", ["range data stale", "link lost"])
+def test_a_failsafe_resume_keeps_the_geofence_latch(outage: str) -> None:
+    """A stop for stale data or link loss while holding outside the geofence, then fresh data with
+    `resume_after_failsafe`: the hold stays latched "until the pilot takes over" (rule 4). Before
+    (found by the review of 2026-12-25) the failsafe latch replaced the geofence's and the resume
+    cleared both: a PX4 flown back inside by its failsafe's RTL got the hold offer, returned to
+    OFFBOARD by itself and was flown on guidance. Now no stream goes to a latched vehicle in
+    another mode, and in our mode it gets the hold."""
+    s = make(resume_after_failsafe=True)
+    for k in range(10):
+        feed(s, 0.1 * k, mode_ours=True, converged=True, pos=(50.0, 0.0))
+    assert s.state == State.TRACKING
+    t = 1.0
+    feed(s, t, mode_ours=True, converged=True, pos=(150.0, 0.0))
+    assert (s.state, s.stream) == (State.HOLDING, Stream.HOLD)
+    if outage == "link lost":
+        t += 4.0
+    else:
+        t += 1.0
+        s.heartbeat(t, flavour="px4", mode_ours=True, armed=True, mode_name="OFFBOARD")
+    s.tick(t)
+    assert (s.state, s.stream) == (State.FAILSAFE, Stream.NONE)
+    for _ in range(5):  # back inside in the autopilot's RTL, data fresh: resumed, still latched
+        t += 0.1
+        feed(s, t, mode_ours=False, converged=True, pos=(20.0, 0.0))
+        assert (s.state, s.stream, s.latched) == (State.STANDBY, Stream.NONE, "geofence"), s.reason
+    feed(s, t + 0.1, mode_ours=True, converged=True, pos=(20.0, 0.0))
+    assert (s.state, s.stream) == (State.HOLDING, Stream.HOLD)
+
+
+def test_state_changes_are_counted_and_only_the_latest_kept() -> None:
+    """A flight of hours whose state flaps must not grow a list without end."""
+    from rangeloc_mav.service.supervisor import CHANGES_KEPT
+
+    s = make()
+    t = 0.0
+    for _ in range(CHANGES_KEPT):  # tracking -> initialising (a restart leaves at once) -> tracking ...
+        t += 0.1
+        feed(s, t, mode_ours=True, converged=True)
+        t += 0.1
+        feed(s, t, mode_ours=True, restarted=True)
+    assert s.change_count > CHANGES_KEPT and len(s.changes) == CHANGES_KEPT
+    assert s.changes[-1].time == pytest.approx(t)

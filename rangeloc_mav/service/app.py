@@ -40,7 +40,7 @@ from rangeloc_mav.mavlink.link import LinkStats, MavlinkLink
 from rangeloc_mav.mavlink.tlog import LINK_AUTOPILOT, LINK_RANGE, LINK_SERVICE, TlogWriter
 from rangeloc_mav.mavlink.transport import LinkError
 from rangeloc_mav.pose_history import PoseHistory
-from rangeloc_mav.service.flight_record import FlightRecord, open_record
+from rangeloc_mav.service.flight_record import open_record
 from rangeloc_mav.service.streamer import AltitudeHold, Setpoint, SetpointStreamer
 from rangeloc_mav.service.supervisor import (
     STATE_CODES,
@@ -140,9 +140,9 @@ class Service:
         g = config.guidance
         self.localiser = Localiser(config.estimator, g.core(), min_standoff=config.safety.min_standoff)
         self.poses = PoseHistory()
-        # auto_engage only: with wait_for_pilot the service never selects the mode, restarted or not
-        auto = config.engagement.policy == "auto_engage"
-        self.flight_record = open_record(config.logging.tlog_dir) if auto else FlightRecord(None)
+        # either policy: a restarted run neither auto-engages an earlier run's flight again nor, on
+        # PX4, offers the hold stream that would take it back out of PX4's offboard-loss failsafe
+        self.flight_record = open_record(config.logging.tlog_dir)
         self.supervisor = Supervisor(config.engagement, config.safety, altitude=g.altitude,
                                      engaged_before=self.flight_record.recorded)
         self.filter = mm.MessageFilter(
@@ -363,7 +363,7 @@ class Service:
             "links": links,
             "tlog": str(self.tlog.path) if self.tlog is not None and self.tlog.path else None,
             "tlog_dropped": self.tlog.dropped if self.tlog is not None else 0,
-            "state_changes": len(self.supervisor.changes),
+            "state_changes": self.supervisor.change_count,
             "estimator": {"reinitialisations": self._reinits_before + tracker.reinitialisations,
                           "last_reinit_reason": self._last_reinit_reason,
                           "reinit_reasons": dict(self.reinit_reasons),
@@ -387,7 +387,7 @@ class Service:
 
     def _on_message(self, msg: Any, link: MavlinkLink) -> None:
         try:
-            self._handle(msg)
+            self._handle(msg, link)
         except Exception:  # input we did not write must never take the service down
             self.handler_errors += 1
             if self.handler_errors == 1 or self.handler_errors % 1000 == 0:
@@ -399,7 +399,7 @@ class Service:
         set the clock 49 days on and latched a link-loss failsafe (found by fuzzing)."""
         return self._vehicle_time is not None and boot_s + self._boot_offset - self.now() > CLOCK_LEAD_MAX_S
 
-    def _handle(self, msg: Any) -> None:
+    def _handle(self, msg: Any, link: MavlinkLink | None = None) -> None:
         if self.config.time_scale != 1.0 and msg.get_srcSystem() == self.config.autopilot.system_id \
                 and msg.get_srcComponent() == self.config.autopilot.component_id:
             ms = getattr(msg, "time_boot_ms", None)
@@ -424,7 +424,10 @@ class Service:
             self.streamer.update_own(down=s.down)
             self._apply(self.supervisor.position(now, s.north, s.east, -s.down))
         elif isinstance(ev, mm.StatusEvent):
-            self._on_status(ev.status, now)
+            # the autopilot's heartbeat counts only on its own link, the one setpoints leave on: a
+            # range_link that also carries the autopilot must not keep a silent link "up"
+            if link is None or link is not self.range_link:
+                self._on_status(ev.status, now)
         elif isinstance(ev, mm.CommandAckEvent):
             self._vehicle_log.info(now, "COMMAND_ACK %d result %d", ev.command, ev.result)
         elif isinstance(ev, mm.StatusTextEvent):
@@ -449,6 +452,7 @@ class Service:
         latest = self.poses.latest
         if latest is not None and s.time_s < latest.time_s:
             self.position_resets["time went backwards"] += 1
+            self._rates_requested_at = None  # a rebooted autopilot forgot them: ask at its next heartbeat
             return
         self.position_resets["origin moved"] += 1
         log.warning("position origin moved by %.1f m at t=%.3f s (EKF reset): pose history cleared, "
@@ -485,8 +489,11 @@ class Service:
             self.filter.rejections["heartbeat of another flavour"] += 1
             return
         self.gate.heard()
-        if self._position_missing(now) and (
-            self._rates_requested_at is None or now - self._rates_requested_at >= REQUEST_RETRY_S
+        # at the first heartbeat (positions may come before it on serial or TCP, where the
+        # autopilot streams its defaults: the 4 Hz heartbeat and HOME_POSITION would never be
+        # asked for), and again while no position arrives
+        if self._rates_requested_at is None or (
+            self._position_missing(now) and now - self._rates_requested_at >= REQUEST_RETRY_S
         ):
             self._request_rates(now)
         self._apply(self.supervisor.heartbeat(
@@ -497,9 +504,10 @@ class Service:
             self.notifier.ready(self._status_line())
             log.info("autopilot link up: READY")
             if self.supervisor.taken_back:
-                log.warning("this flight was engaged by an earlier run and is now in %s: auto_engage "
-                            "sends no mode, arm or takeoff command in this run, as after its own "
-                            "engagement (the pilot may select the mode)", status.mode_name or "another mode")
+                log.warning("this flight was engaged by an earlier run and is now in %s: latched as a "
+                            "takeover, so no setpoint (not even PX4's hold offer) and no mode, arm or "
+                            "takeoff command goes out until it is disarmed (on ArduPilot, or until the "
+                            "pilot selects GUIDED again)", status.mode_name or "another mode")
 
     def _position_missing(self, now: float) -> bool:
         return self._last_position_rx is None or now - self._last_position_rx > 2.0

@@ -1,17 +1,19 @@
 """The engaged-flight record: a file that tells a restarted service its vehicle's flight was
-engaged by an earlier run, so that `auto_engage` does not take it back (supervisor.py,
-`engaged_before`).
+engaged by an earlier run, so that it does not take it back (supervisor.py, `engaged_before`).
 
 The supervisor's latches live in memory. A service that systemd restarts in the air (a crash)
 would otherwise first hear the vehicle in the pilot's mode, or in the mode the autopilot's
-failsafe chose when our setpoints stopped, and auto-engage it again. The record is written when
+failsafe chose when our setpoints stopped, and auto-engage it again; or, with either policy, offer
+PX4 the hold stream, and PX4 returns to OFFBOARD by itself out of its offboard-loss failsafe once
+setpoints resume. The record is written when
 a flight is first engaged and removed when the vehicle disarms (or is first heard disarmed). A
-record left by a flight the service never saw end (power cut in the air) only stops auto_engage
-for the next flight that is first heard armed: it fails on the safe side.
+record left by a flight the service never saw end (power cut in the air) only withholds the
+stream and auto_engage from the next flight that is first heard armed in another mode, until it
+is disarmed: it fails on the safe side.
 
 Where: the systemd unit's StateDirectory ($STATE_DIRECTORY), else the tlog directory; with
-neither, no record (a restart then auto-engages as a first start would; `open_record` warns at
-start). Writing it never stops
+neither, no record (a restart then acts as a first start would; `open_record` warns at start).
+Writing it never stops
 the service: an error is logged once and the record is tried again at the next change.
 """
 
@@ -38,12 +40,12 @@ def record_path(tlog_dir: str | None, environ: dict[str, str] | None = None) -> 
 
 
 def open_record(tlog_dir: str | None, environ: dict[str, str] | None = None) -> FlightRecord:
-    """The record for an auto_engage service; with no place for it, say so once, at start."""
+    """The service's record; with no place for it, say so once, at start."""
     path = record_path(tlog_dir, environ)
     if path is None:
-        log.warning("auto_engage with neither $STATE_DIRECTORY nor logging.tlog_dir: no engaged-flight "
-                    "record, so a service restarted in the air will auto-engage again "
-                    "(docs/service-behaviour.md)")
+        log.warning("neither $STATE_DIRECTORY nor logging.tlog_dir: no engaged-flight record, so a "
+                    "service restarted in the air may take its flight back (auto_engage, or PX4 "
+                    "out of its offboard-loss failsafe) (docs/service-behaviour.md)")
     return FlightRecord(path)
 
 
@@ -69,7 +71,7 @@ class FlightRecord:
         except OSError as exc:
             if not self._warned:
                 self._warned = True
-                log.error("engaged-flight record %s: %s (a restart in the air may auto-engage again)",
+                log.error("engaged-flight record %s: %s (a restart in the air may take the flight back)",
                           self.path, exc)
             return
         self.recorded = engaged

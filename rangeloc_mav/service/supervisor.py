@@ -34,6 +34,7 @@ Rules that never bend:
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -136,6 +137,8 @@ TRACKING_HOLD_S = 1.0
 # collapsed onto a wrong cluster) stays `tracking` while its 1-sigma grows from 3 to 4.5 m (1.5 s
 # on the one such flight, docs/real-firmware.md); the stream is guidance in both states.
 TRACKING_EXIT_FACTOR = 1.5
+# State changes kept in memory (a flight of hours must not grow a list); all are counted and logged.
+CHANGES_KEPT = 256
 # A vehicle below this altitude is on the ground (for the takeoff command).
 AIRBORNE_M = 1.0
 
@@ -161,7 +164,8 @@ class Supervisor:
         self.state = State.WAITING_FOR_VEHICLE
         self.stream = Stream.NONE
         self.reason = "no heartbeat yet"
-        self.changes: list[StateChange] = []
+        self.changes: deque[StateChange] = deque(maxlen=CHANGES_KEPT)  # the latest, for tests and logs
+        self.change_count = 0  # all of them (the summary's state_changes)
         # facts
         self._hb_time: float | None = None
         self._flavour: str | None = None
@@ -182,6 +186,8 @@ class Supervisor:
         # decisions
         self._latch: str | None = None
         self._latch_reason = ""
+        # a failsafe latch that replaced a geofence latch: a resume goes back to the geofence's
+        self._fence_under_failsafe = False
         self._engaged_once = False
         self._hold_since: float | None = None
         self._last_engage_cmd: float | None = None
@@ -209,6 +215,12 @@ class Supervisor:
             if self._flight_engaged and armed:  # an earlier run's flight, under way: engaged, as if by us
                 self._engaged_once = self._armed_once = self._takeoff_done = True
                 self._taken_back = not mode_ours
+                if self._taken_back:
+                    # someone else has it (the pilot, or the autopilot's failsafe when the earlier
+                    # run's setpoints stopped), as if they took it from this run: a pilot latch. It
+                    # matters on PX4, which goes back to OFFBOARD by itself out of its offboard-loss
+                    # failsafe once setpoints resume: a hold offer would take the vehicle back.
+                    self._set_latch(_PILOT, f"an earlier run's flight, in {mode_name or 'another mode'}")
             self._flight_engaged = self._flight_engaged and armed  # on the ground: a new flight
         self._hb_time, self._flavour = now, flavour
         if not mode_ours:
@@ -220,6 +232,7 @@ class Supervisor:
             self._flight_engaged = False
             if self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
                 self._latch = None  # a new engagement is the pilot's
+            self._fence_under_failsafe = False
         if was_ours and not mode_ours and self.state in ENGAGED_STATES:
             self._set_latch(_PILOT, f"pilot took over ({mode_name or 'mode changed'})")
         elif (
@@ -322,6 +335,10 @@ class Supervisor:
         return None
 
     def _set_latch(self, kind: str, reason: str) -> None:
+        if kind == _FAILSAFE and self._latch == _GEOFENCE:
+            self._fence_under_failsafe = True
+        elif kind == _PILOT:  # the pilot has taken over: the geofence latch is theirs to clear
+            self._fence_under_failsafe = False
         self._latch, self._latch_reason = kind, reason
 
     # --- the rule -----------------------------------------------------------------------------
@@ -338,6 +355,7 @@ class Supervisor:
                 SEVERITY_NOTICE if state in ENGAGED_STATES else SEVERITY_INFO)
             change = StateChange(now, self.state, state, reason, stream, severity)
             self.changes.append(change)
+            self.change_count += 1
             actions.append(change)
         self.state, self.stream, self.reason = state, stream, reason
         if state in ENGAGED_STATES:
@@ -353,7 +371,9 @@ class Supervisor:
         stale = self._stale_reason(now)
         if self._latch == _FAILSAFE and self.engagement.resume_after_failsafe and link_up and stale is None \
                 and self._est_valid:
-            self._latch = None  # configured: resuming after our own failsafe is allowed
+            # configured: resuming after our own failsafe is allowed, but not out of a geofence hold
+            self._latch = _GEOFENCE if self._fence_under_failsafe else None
+            self._fence_under_failsafe = False
         if not link_up:
             if self.state in ENGAGED_STATES:
                 self._set_latch(_FAILSAFE, "link lost")
@@ -366,8 +386,10 @@ class Supervisor:
         if self._latch == _FAILSAFE:
             return State.FAILSAFE, Stream.NONE, self._latch_reason
         if not self._mode_ours:
-            if self._latch == _GEOFENCE:  # left HOLDING by a mode change was handled as pilot
-                self._latch = None
+            if self._latch == _GEOFENCE:
+                # latched, in another mode without a pilot latch (a resume after a failsafe that
+                # stopped a hold, the autopilot's RTL flying it in): no stream, so no PX4 re-entry
+                return State.STANDBY, Stream.NONE, self._latch_reason + " (latched)"
             # PX4 refuses OFFBOARD without recent setpoints: offer a hold stream to engage into.
             offer = self._flavour == "px4" and stale is None and self._est_valid
             if offer:
