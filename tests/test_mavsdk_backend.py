@@ -139,6 +139,42 @@ def test_close_waits_for_the_mavsdk_call_in_flight(wait_s: float, expected: list
     assert asyncio.run(go()) == expected
 
 
+@pytest.mark.timeout(30)
+def test_an_engage_command_that_waited_too_long_is_dropped_not_run() -> None:
+    """Mode, arm and takeoff commands wait in one queue behind each other, and an unanswered one holds
+    the worker for up to COMMAND_TIMEOUT_S. One that waited longer than ENGAGE_MAX_AGE_S is dropped
+    and counted: run late, an offboard.start could follow the pilot's takeover (the review of
+    2026-12-25); the supervisor re-sends it while it still wants it. The real MAVSDK link and worker,
+    stand-in calls for the slow command and for offboard.start (no autopilot answers here)."""
+
+    async def go() -> tuple[list[str], dict[str, int]]:
+        link = MavsdkLink("udpin:127.0.0.1:0", MavCodec(1, 191), lambda *_: None)
+        await link.open()
+        link._found.set()  # as if MAVSDK had found the autopilot
+        events: list[str] = []
+
+        async def unanswered() -> None:
+            await asyncio.sleep(mavsdk_link.ENGAGE_MAX_AGE_S + 0.5)
+            events.append("slow command done")
+
+        async def start(tag: str) -> None:
+            events.append(tag)
+
+        try:
+            link._queue("send_command 511", unanswered)
+            link._queue("offboard.start", lambda: start("late start"))  # waits behind it: too long
+            await asyncio.sleep(mavsdk_link.ENGAGE_MAX_AGE_S + 1.0)
+            link._queue("offboard.start", lambda: start("fresh start"))  # the worker is idle: runs
+            await asyncio.sleep(0.3)
+        finally:
+            link.close()
+        return events, dict(link.stats.mavsdk_errors)
+
+    events, errors = asyncio.run(go())
+    assert events == ["slow command done", "fresh start"], events
+    assert errors == {"offboard.start: stale, dropped": 1}, errors
+
+
 # --- flights ------------------------------------------------------------------------------------
 
 

@@ -78,6 +78,12 @@ log = logging.getLogger("rangeloc_mav.mavsdk")
 COMMAND_TIMEOUT_S = 5.0  # wall clock; MAVSDK gives up on an unanswered command after about 2 s itself
 COMMAND_QUEUE = 32  # commands waiting for the worker; more are dropped and counted
 CLOSE_WAIT_S = 3.0  # wall clock close() waits for a MAVSDK call in flight (an unanswered command's retries)
+# A mode, arm or takeoff command that waited longer than this behind another (an unanswered one
+# holds the worker up to COMMAND_TIMEOUT_S) is dropped and counted, not run: the supervisor decided
+# it then, and re-sends it every COMMAND_RETRY_S (2 s) while it still wants it. Run late, it could
+# follow the pilot's takeover (found by the review of 2026-12-25). Wall clock.
+ENGAGE_MAX_AGE_S = 1.0
+ENGAGE_LABELS = frozenset({"offboard.start", "action.arm", "action.takeoff"})
 
 
 @dataclass
@@ -129,7 +135,9 @@ class MavsdkLink(MavlinkLink):
         self._offboard: OffboardAsync | None = None
         self._action: ActionAsync | None = None
         self._direct: MavlinkDirectAsync | None = None
-        self._commands: asyncio.Queue[tuple[str, Callable[[], Awaitable[Any]]]] = asyncio.Queue(COMMAND_QUEUE)
+        # (label, call, when queued: time.monotonic())
+        self._commands: asyncio.Queue[tuple[str, Callable[[], Awaitable[Any]], float]] = asyncio.Queue(
+            COMMAND_QUEUE)
         self._tasks: list[asyncio.Task[None]] = []
         self._found = asyncio.Event()  # MAVSDK has found the autopilot, the plugins exist
         # MAVSDK's blocking calls, one at a time, on a thread close() can wait for (module doc)
@@ -303,7 +311,8 @@ class MavsdkLink(MavlinkLink):
         return True
 
     def _command(self, msg: Any) -> bool:
-        """Queued (commands sent before MAVSDK has found the autopilot wait for it in the worker)."""
+        """Queued (commands sent before MAVSDK has found the autopilot wait for it in the worker;
+        a mode, arm or takeoff command that waited over ENGAGE_MAX_AGE_S is dropped there)."""
         cmd = int(msg.command)
         if cmd == mavlink2.MAV_CMD_DO_SET_MODE and self._is_engage(msg):
             return self._queue("offboard.start", self._start_offboard)
@@ -370,7 +379,7 @@ class MavsdkLink(MavlinkLink):
 
     def _queue(self, label: str, call: Callable[[], Awaitable[Any]]) -> bool:
         try:
-            self._commands.put_nowait((label, call))
+            self._commands.put_nowait((label, call, time.monotonic()))
         except asyncio.QueueFull:
             self._stats.mavsdk_errors[f"{label}: queue full"] += 1
             return False
@@ -382,7 +391,11 @@ class MavsdkLink(MavlinkLink):
         """One command at a time: MAVSDK answers BUSY to overlapping ones; each gets one try."""
         await self._found.wait()
         while True:
-            label, call = await self._commands.get()
+            label, call, queued_at = await self._commands.get()
+            if label in ENGAGE_LABELS and time.monotonic() - queued_at > ENGAGE_MAX_AGE_S:
+                self._stats.mavsdk_errors[f"{label}: stale, dropped"] += 1
+                log.info("MAVSDK %s dropped: queued %.1f s ago", label, time.monotonic() - queued_at)
+                continue
             try:
                 await asyncio.wait_for(call(), COMMAND_TIMEOUT_S)
                 log.info("MAVSDK %s done", label)
