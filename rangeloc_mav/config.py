@@ -259,7 +259,7 @@ class EstimatorConfig:
     max_range: float = 1.0e4  # m
     max_predict_gap: float = 30.0  # s, a longer gap between ranges re-initialises
     second_order: bool = True  # range curvature terms in the update and gate (matter only while P is wide)
-    iterations: int = 1  # Gauss-Newton passes of the range update (1 = EKF, > 1 = iterated EKF)
+    iterations: int = 1  # Gauss-Newton passes of the range update (1 = EKF, > 1 = iterated EKF), 1..20
     batch_window: float = 5.0  # s after a prior start during which all ranges are re-linearised (0 = off)
     rejection_recovery: Literal["inflate", "restart"] = "inflate"  # first answer to a run of rejections
     inflate_hold: float = 10.0  # s: a second run of rejections this soon after an inflation restarts
@@ -430,8 +430,8 @@ class IdentityConfig:
 class ServiceGuidanceConfig(GuidanceConfig):
     """GuidanceConfig plus what the live setpoint stream needs."""
 
-    setpoint_rate: float = 10.0  # Hz, SET_POSITION_TARGET_LOCAL_NED stream rate (PX4 needs > 2)
-    altitude: float = 15.0  # m above home, held with a P controller on vd
+    setpoint_rate: float = 10.0  # Hz, 5..100, SET_POSITION_TARGET_LOCAL_NED stream rate (PX4 needs > 2)
+    altitude: float = 15.0  # m above home (<= 1000), held with a P controller on vd
     altitude_gain: float = 0.8  # 1/s, vd = gain * altitude error
     max_vertical_speed: float = 2.0  # m/s, |vd| limit of the altitude controller
 
@@ -455,7 +455,7 @@ class EngagementConfig:
     policy: Literal["wait_for_pilot", "auto_engage"] = "wait_for_pilot"  # who selects OFFBOARD/GUIDED
     arm: bool = False  # auto_engage only: arm the vehicle
     takeoff: bool = False  # auto_engage only: take off to takeoff_altitude (needs arm)
-    takeoff_altitude: float = 15.0  # m above home
+    takeoff_altitude: float = 15.0  # m above home (<= 1000)
     resume_after_failsafe: bool = False  # resume commanding by itself after stale data / link loss
 
     def __post_init__(self) -> None:
@@ -472,8 +472,8 @@ class SafetyConfig:
 
     geofence_radius: float = 300.0  # m around home (horizontal); outside it the service holds
     min_standoff: float = 5.0  # m (3-D, <= 1000) from the target, by the estimate and the measured range
-    max_data_age: float = 1.0  # s, position or range data older than this stops commanding
-    link_timeout: float = 3.0  # s without an autopilot HEARTBEAT = link lost
+    max_data_age: float = 1.0  # s (<= 10), position or range data older than this stops commanding
+    link_timeout: float = 3.0  # s (> 1) without an autopilot HEARTBEAT = link lost
 
     def __post_init__(self) -> None:
         require(self.geofence_radius > 0, "geofence_radius", "must be > 0")
@@ -495,7 +495,7 @@ class LoggingConfig:
     def __post_init__(self) -> None:
         level = self.level.upper()
         require(level in ("DEBUG", "INFO", "WARNING", "ERROR"), "level",
-                f"must be one of DEBUG, INFO, WARNING, ERROR, got {self.level!r}")
+                f"must be one of DEBUG, INFO, WARNING, ERROR (any case), got {self.level!r}")
         object.__setattr__(self, "level", level)  # frozen: normalise once, here
         require(self.tlog_max_file_bytes >= 4096, "tlog_max_file_bytes", "must be >= 4096")
         require(
@@ -534,7 +534,7 @@ class AppConfig:
     # one interface, two link implementations over the same transport
     backend: Literal["pymavlink", "mavsdk"] = "pymavlink"  # our pymavlink codec, or MAVSDK 4.x (mavsdk.md)
     # every service timer (setpoint rate, heartbeat, timeouts) runs on the vehicle's clock
-    time_scale: float = 1.0  # SITL only: vehicle clock / wall clock (the stub's speed-up); 1 on a vehicle
+    time_scale: float = 1.0  # SITL only: vehicle / wall clock (the stub's speed-up, 0.1..50); 1 on a vehicle
 
     def __post_init__(self) -> None:
         require(0.1 <= self.time_scale <= 50.0, "time_scale", "must be in [0.1, 50]")

@@ -38,3 +38,16 @@ def test_bench_quick_writes_every_key(tmp_path: Path) -> None:
     assert data["details"]["e2e_samples"] > 0 and data["details"]["e2e_loaded_samples"] > 0
     for key in KEYS:  # the table names every figure
         assert key in proc.stdout, key
+
+
+def test_bench_without_psutil_says_what_to_install() -> None:
+    """A plain `pip install .` (the /opt venv of docs/service.md) has no psutil: bench said so with a
+    traceback after a few stages. psutil is hidden from the child (None in sys.modules, as Python
+    treats a module that cannot be imported); nothing of the bench runs."""
+    code = ("import sys; sys.modules['psutil'] = None; from rangeloc_mav.cli import main; "
+            "sys.argv = ['rangeloc-mav', 'bench', '--quick']; sys.exit(main())")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "rangeloc-mav bench: needs psutil, which a plain install leaves out: "
+        "pip install 'rangeloc-mav[bench]' (or pip install psutil)"]

@@ -196,3 +196,44 @@ def test_run_reports_install_errors_with_status_1(tmp_path: Path, sources: tuple
     config, exe = sources  # exe is under /tmp: hidden from the service
     assert install.run(_args(config=config, executable=exe, root=tmp_path / "root")) == 1
     assert "ProtectHome" in capsys.readouterr().err
+
+
+def test_an_image_built_with_root_gets_a_config_the_service_can_read_at_boot(
+        tmp_path: Path, sources: tuple[Path, Path]) -> None:
+    """--root writes the config before the rangeloc group exists (sysusers.d makes it at boot), so it
+    cannot chown it: root:root 0640 is a config the service, User=rangeloc, cannot read, and it would
+    exit 2 at its first start (found by a fresh user's walk through the docs, 2026-12-25). The real
+    systemd-sysusers and systemd-tmpfiles, run on the image as its first boot runs them, give it
+    the group."""
+    import shutil
+    import subprocess
+
+    if not (shutil.which("systemd-sysusers") and shutil.which("systemd-tmpfiles")):
+        pytest.skip("systemd-sysusers / systemd-tmpfiles not installed")
+    config, exe = sources
+    root = tmp_path / "root"
+    _install(root, config, exe)
+    installed = root / CONFIG_PATH.lstrip("/")
+    tmpfiles = root / install.TMPFILES_PATH.lstrip("/")
+    assert f"z {CONFIG_PATH} 0640 root rangeloc -" in tmpfiles.read_text()
+    (root / "etc/group").touch()
+    (root / "etc/passwd").touch()
+    subprocess.run(["systemd-sysusers", f"--root={root}"], check=True, capture_output=True)
+    image_gid = next(int(line.split(":")[2]) for line in (root / "etc/group").read_text().splitlines()
+                     if line.startswith("rangeloc:"))
+    subprocess.run(["systemd-tmpfiles", f"--root={root}", "--create", str(tmpfiles)], check=True,
+                   capture_output=True)
+    st = installed.stat()
+    assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (0, image_gid, 0o640)
+
+
+def test_run_rejects_a_config_with_a_wrong_key_with_status_2(
+        tmp_path: Path, sources: tuple[Path, Path], capsys) -> None:
+    """The service's own check, not only the YAML syntax: a file with a typo installed fine, and the
+    service then exited 2 at boot and stayed down."""
+    _, exe = sources
+    bad = tmp_path / "typo.yaml"
+    bad.write_text("guidance:\n  sped: 8\n")
+    assert install.run(_args(config=bad, executable=exe, root=tmp_path / "root")) == 2
+    assert "guidance.sped" in capsys.readouterr().err
+    assert not (tmp_path / "root").exists()

@@ -125,6 +125,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        import psutil  # noqa: F401  (the service's memory and CPU figures)
+    except ImportError:
+        print("rangeloc-mav bench: needs psutil, which a plain install leaves out: "
+              "pip install 'rangeloc-mav[bench]' (or pip install psutil)", file=sys.stderr)
+        return 2
     plan = QUICK if args.quick else FULL
     started = datetime.datetime.now(datetime.UTC)
     try:
@@ -660,7 +666,9 @@ def format_table(report: dict[str, Any]) -> str:
                   f"(lost {d['e2e_loaded_lost']}) at {_fmt(d['load_msg_per_s'])} msg/s; loaded p50 "
                   f"{_fmt(d['e2e_p50_loaded_ms'])} ms, max {_fmt(d['e2e_max_loaded_ms'])} ms",
               f"  idle p99 over the first 15 s (ring bank) {_fmt(d['e2e_p99_first_15s_ms'])} ms, "
-              f"after {_fmt(d['e2e_p99_after_15s_ms'])} ms; the service flies {SERVICE_STRATEGY}",
+              + (f"after {_fmt(d['e2e_p99_after_15s_ms'])} ms" if math.isfinite(d["e2e_p99_after_15s_ms"])
+                 else "no samples after it (--quick)")
+              + f"; the service flies {SERVICE_STRATEGY}",
               f"  plan on paper.yaml (band there: a prior) p50 {_fmt(d['plan_paper_p50_us'])} us, "
               f"p99 {_fmt(d['plan_paper_p99_us'])} us; {d['plan_ring_decisions']:.0f} ring-start "
               "decisions timed"]

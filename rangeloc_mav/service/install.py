@@ -5,7 +5,9 @@
 Steps (each one returned as a line, printed by the CLI; nothing is done with --dry-run):
   1. the `rangeloc` system user, in group `dialout` (serial ports), created if missing; a
      sysusers.d entry is also written so an image built with --root gets the user at first boot;
-  2. the config at /etc/rangeloc-mav/config.yaml -- an existing one is kept unless --force;
+  2. the config at /etc/rangeloc-mav/config.yaml, root:rangeloc 0640 -- an existing one is kept
+     unless --force; a tmpfiles.d entry sets that owner at every boot (an image built with --root
+     has no rangeloc group to chown to yet);
   3. the unit at /etc/systemd/system/rangeloc-mav.service with ExecStart pointing at this
      installation's `rangeloc-mav` executable;
   4. `systemctl daemon-reload` and `systemctl enable rangeloc-mav.service`.
@@ -39,6 +41,7 @@ SERIAL_GROUP = "dialout"
 CONFIG_PATH = "/etc/rangeloc-mav/config.yaml"
 UNIT_PATH = f"/etc/systemd/system/{SERVICE_NAME}"
 SYSUSERS_PATH = "/etc/sysusers.d/rangeloc-mav.conf"
+TMPFILES_PATH = "/etc/tmpfiles.d/rangeloc-mav.conf"
 STATE_DIR = "/var/lib/rangeloc-mav"
 EXECUTABLE_NAME = "rangeloc-mav"
 
@@ -49,6 +52,14 @@ SYSUSERS_CONF = f"""\
 # rangeloc-mav service account (systemd-sysusers(8)); serial ports belong to {SERIAL_GROUP}.
 u {SERVICE_USER} - "rangeloc-mav service" {STATE_DIR} /usr/sbin/nologin
 m {SERVICE_USER} {SERIAL_GROUP}
+"""
+
+# The config's owner and mode, set again at every boot (systemd-tmpfiles(8), after sysusers): an
+# image built with --root has no rangeloc group when the file is written, so it cannot be chowned
+# then, and a root:root 0640 config is one the service cannot read.
+TMPFILES_CONF = f"""\
+# rangeloc-mav: the service reads its config, other users do not (systemd-tmpfiles(8)).
+z {CONFIG_PATH} 0640 root {SERVICE_USER} -
 """
 
 Runner = Callable[[Sequence[str]], object]
@@ -103,7 +114,8 @@ def check_executable_visible(executable: Path) -> None:
             raise InstallError(
                 f"{path} is under a directory the service cannot see (ProtectHome=yes, PrivateTmp=yes); "
                 f"install into a system location, e.g. python3 -m venv /opt/rangeloc-mav/venv && "
-                f"/opt/rangeloc-mav/venv/bin/pip install rangeloc-mav (see docs/service.md)"
+                f"/opt/rangeloc-mav/venv/bin/pip install /path/to/rangeloc-mav (the source tree; "
+                f"see docs/service.md)"
             )
 
 
@@ -221,6 +233,9 @@ def install_service(
             f"skip creating user {SERVICE_USER} (root is {root_path}; sysusers.d creates it at boot)"
         )
 
+    tmpfiles_dst = _under(root_path, TMPFILES_PATH)
+    do(f"write {tmpfiles_dst}", lambda: _write(tmpfiles_dst, TMPFILES_CONF.encode(), 0o644))
+
     # 2. the config: never clobber a tuned config without --force
     if config_text is None:
         steps.append(f"keep existing {config_dst}")
@@ -231,7 +246,8 @@ def install_service(
             steps.append(f"keep existing {config_dst} (differs from {config_src}; use --force to overwrite)")
     else:
         verb = "overwrite" if config_dst.exists() else "write"
-        # root:rangeloc 0640 -- the service reads it, other users do not.
+        # root:rangeloc 0640 -- the service reads it, other users do not. Under --root the group
+        # is made at boot: the tmpfiles.d line above sets the owner then.
         do(f"{verb} {config_dst} from {config_src}", lambda: _write(config_dst, config_text, 0o640, live))
 
     # 3. the unit
@@ -289,10 +305,12 @@ def run(args: argparse.Namespace) -> int:
         print("install-service: run as root (sudo), or use --dry-run / --root DIR", file=sys.stderr)
         return 1
     if args.config is not None:
-        from rangeloc_mav.config import ConfigError, load_yaml
+        from rangeloc_mav.config import ConfigError, load_app_config
 
         try:
-            load_yaml(args.config)  # a YAML error here beats a service that exits 2 at boot
+            # the service's own check (YAML, every key, type and bound): an error here beats a
+            # service that exits 2 at boot and stays down
+            load_app_config(args.config)
         except ConfigError as exc:
             print(f"install-service: {exc}", file=sys.stderr)
             return 2
