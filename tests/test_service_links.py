@@ -119,31 +119,42 @@ def test_rates_are_requested_even_if_positions_arrive_before_the_first_heartbeat
     """ArduPilot already streams LOCAL_POSITION_NED (its SRx defaults) on a link without a peer lock
     (serial, TCP): positions arrive before the first heartbeat. The rates (the 4 Hz heartbeat that
     sees a takeover within 0.25 s, HOME_POSITION for the geofence's centre) must still be asked
-    for. Before, they were asked for only at a heartbeat while no position had come for 2 s."""
+    for. Before, they were asked for only at a heartbeat while no position had come for 2 s. They
+    are asked for once per boot: again after the autopilot reboots (it forgot them), and not at
+    every heartbeat while positions flow."""
     cfg = from_mapping(AppConfig, {"logging": {"tlog_dir": None}, "link": {"url": "tcp:127.0.0.1:5760"}})
     ap, dec = mavlink2.MAVLink(None, 1, 1), MavCodec(1, 191)
+
+    heartbeat = mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 5, 4, 3)
 
     def frame(msg: Any) -> Any:
         return dec.decode(bytes(msg.pack(ap)))[0]
 
-    async def main() -> list[Any]:
+    async def main() -> tuple[list[Any], list[Any]]:
         svc = Service(cfg, install_signals=False)
         out: list[Any] = []
+        first_boot = 0
         svc._send = lambda msg: out.append(msg) or True  # type: ignore[method-assign]
         clock = [0.0]
         svc.now = lambda: clock[0]  # type: ignore[method-assign]
-        for k in range(40):  # 2 s: positions at 20 Hz, ArduPilot heartbeats at 1 Hz (its default)
-            clock[0] = k * 0.05
-            svc._on_message(frame(mavlink2.MAVLink_local_position_ned_message(
-                k * 50, 0.0, 0.0, -15.0, 0, 0, 0)), None)
-            if k % 20 == 5:
-                svc._on_message(frame(mavlink2.MAVLink_heartbeat_message(
-                    mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 5, 4, 3)), None)
+        for boot in range(2):  # 4 s each: positions at 20 Hz, heartbeats at 1 Hz (ArduPilot's default)
+            for k in range(80):
+                clock[0] = 4.0 * boot + k * 0.05
+                svc._on_message(frame(mavlink2.MAVLink_local_position_ned_message(
+                    k * 50, 0.0, 0.0, -15.0, 0, 0, 0)), None)  # time_boot_ms from 0 again: a reboot
+                if k % 20 == 5:
+                    svc._on_message(frame(heartbeat), None)
+            if boot == 0:
+                first_boot = len(out)
         svc.streamer.stop()
-        return out
+        return out[:first_boot], out[first_boot:]
 
-    out = asyncio.run(main())
-    intervals = [m for m in out if m.get_type() == "COMMAND_LONG"
-                 and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL]
-    hb_rate = [m for m in intervals if int(m.param1) == mavlink2.MAVLINK_MSG_ID_HEARTBEAT]
-    assert hb_rate, f"no HEARTBEAT rate request sent (sent: {[m.get_type() for m in out]})"
+    def heartbeat_rate_requests(sent: list[Any]) -> int:
+        return sum(1 for m in sent if m.get_type() == "COMMAND_LONG"
+                   and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+                   and int(m.param1) == mavlink2.MAVLINK_MSG_ID_HEARTBEAT)
+
+    before, after = asyncio.run(main())
+    assert heartbeat_rate_requests(before) == 1, [m.get_type() for m in before]
+    assert heartbeat_rate_requests(after) == 1, [m.get_type() for m in after]  # after the reboot

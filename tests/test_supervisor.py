@@ -439,6 +439,29 @@ def test_a_restart_in_the_air_never_auto_engages_the_flight_again(flavour: str) 
     assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand | TakeoffCommand)]
 
 
+@pytest.mark.parametrize("policy", ["auto_engage", "wait_for_pilot"])
+def test_a_restart_inside_px4s_offboard_loss_timeout_does_not_take_the_vehicle_back(policy: str) -> None:
+    """Restarted within COM_OF_LOSS_T of the crash, the run's first heartbeat still shows OFFBOARD,
+    and PX4 goes to AUTO_LOITER only then, before this run has commanded anything. That is the
+    autopilot's failsafe taking the flight from the earlier run: latched as a takeover, no hold
+    offer (the review of 2026-12-25 found the window: the first version latched only on the first
+    heartbeat)."""
+    s = make_restarted(policy)
+    s.heartbeat(0.0, flavour="px4", mode_ours=True, armed=True, mode_name="OFFBOARD")
+    assert s.state == State.STANDBY and s.latched is None  # no data yet: nothing commanded
+    acts: list[object] = []
+    for k in range(1, 60):
+        acts += feed(s, 0.1 * k, mode_ours=False, flavour="px4", armed=True)
+        assert s.stream == Stream.NONE, (k, s.reason)
+    assert s.latched == "pilot" and s.taken_back and "earlier run" in s.reason
+    assert not [a for a in acts if isinstance(a, EngageCommand | ArmCommand | TakeoffCommand)]
+    flown = make_restarted(policy)  # still in OFFBOARD when the data comes: it flies on, as before
+    feed(flown, 0.0, mode_ours=True, flavour="px4", armed=True)
+    assert flown.stream == Stream.GUIDANCE and flown.latched is None
+    feed(flown, 0.1, mode_ours=False, flavour="px4", armed=True)  # then a takeover, as ever
+    assert (flown.stream, flown.latched) == (Stream.NONE, "pilot")
+
+
 def test_the_record_is_kept_while_engaged_and_dropped_on_the_ground() -> None:
     """flight_engaged (what the state file says) turns on at the first engagement and off at the
     disarm; a record from a flight first heard on the ground is dropped at once and engages as
@@ -498,6 +521,7 @@ def test_a_failsafe_resume_keeps_the_geofence_latch(outage: str) -> None:
         t += 0.1
         feed(s, t, mode_ours=False, converged=True, pos=(20.0, 0.0))
         assert (s.state, s.stream, s.latched) == (State.STANDBY, Stream.NONE, "geofence"), s.reason
+        assert s.reason == "outside geofence (latched)"  # the fence's reason, not the failsafe's
     feed(s, t + 0.1, mode_ours=True, converged=True, pos=(20.0, 0.0))
     assert (s.state, s.stream) == (State.HOLDING, Stream.HOLD)
 

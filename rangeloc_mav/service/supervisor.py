@@ -103,6 +103,8 @@ class TakeoffCommand:
 
 Action = StateChange | EngageCommand | ArmCommand | TakeoffCommand
 
+GEOFENCE_REASON = "outside geofence"
+
 # Latch kinds.
 _PILOT = "pilot"
 _FAILSAFE = "failsafe"
@@ -199,6 +201,7 @@ class Supervisor:
         # disarmed since: what the shell's state file records.
         self._flight_engaged = engaged_before
         self._taken_back = False  # this run started on an earlier run's flight, in another mode
+        self._inherited = False  # ... on an earlier run's flight, and has not commanded it yet
 
     # --- events -------------------------------------------------------------------------------
 
@@ -214,13 +217,7 @@ class Supervisor:
         if self._hb_time is None:  # the first heartbeat of this run
             if self._flight_engaged and armed:  # an earlier run's flight, under way: engaged, as if by us
                 self._engaged_once = self._armed_once = self._takeoff_done = True
-                self._taken_back = not mode_ours
-                if self._taken_back:
-                    # someone else has it (the pilot, or the autopilot's failsafe when the earlier
-                    # run's setpoints stopped), as if they took it from this run: a pilot latch. It
-                    # matters on PX4, which goes back to OFFBOARD by itself out of its offboard-loss
-                    # failsafe once setpoints resume: a hold offer would take the vehicle back.
-                    self._set_latch(_PILOT, f"an earlier run's flight, in {mode_name or 'another mode'}")
+                self._inherited = True
             self._flight_engaged = self._flight_engaged and armed  # on the ground: a new flight
         self._hb_time, self._flavour = now, flavour
         if not mode_ours:
@@ -233,7 +230,16 @@ class Supervisor:
             if self._latch in (_PILOT, _FAILSAFE, _GEOFENCE):
                 self._latch = None  # a new engagement is the pilot's
             self._fence_under_failsafe = False
-        if was_ours and not mode_ours and self.state in ENGAGED_STATES:
+            self._inherited = False
+        if self._inherited and not mode_ours and self._latch is None and self.state not in ENGAGED_STATES:
+            # An earlier run's flight in another mode before this run commanded it: someone else has
+            # it (the pilot, or the autopilot's failsafe when the earlier run's setpoints stopped;
+            # PX4 leaves OFFBOARD COM_OF_LOSS_T after them, so the first heartbeat may still show
+            # it), as if they took it from this run: a pilot latch. On PX4 a hold offer would take
+            # the vehicle back out of its offboard-loss failsafe, which returns to OFFBOARD by itself.
+            self._taken_back = True
+            self._set_latch(_PILOT, f"an earlier run's flight, in {mode_name or 'another mode'}")
+        elif was_ours and not mode_ours and self.state in ENGAGED_STATES:
             self._set_latch(_PILOT, f"pilot took over ({mode_name or 'mode changed'})")
         elif (
             mode_ours and self._latch == _PILOT and self.stream == Stream.NONE
@@ -360,6 +366,7 @@ class Supervisor:
         self.state, self.stream, self.reason = state, stream, reason
         if state in ENGAGED_STATES:
             self._flight_engaged = True
+            self._inherited = False
         actions += self._engagement_actions(now)
         return actions
 
@@ -372,7 +379,10 @@ class Supervisor:
         if self._latch == _FAILSAFE and self.engagement.resume_after_failsafe and link_up and stale is None \
                 and self._est_valid:
             # configured: resuming after our own failsafe is allowed, but not out of a geofence hold
-            self._latch = _GEOFENCE if self._fence_under_failsafe else None
+            if self._fence_under_failsafe:
+                self._set_latch(_GEOFENCE, GEOFENCE_REASON)
+            else:
+                self._latch = None
             self._fence_under_failsafe = False
         if not link_up:
             if self.state in ENGAGED_STATES:
@@ -405,8 +415,8 @@ class Supervisor:
         if self._latch == _GEOFENCE or (
             self._pos is not None and not inside_geofence(*self._pos, self._home, self.safety.geofence_radius)
         ):
-            self._set_latch(_GEOFENCE, "outside geofence")
-            return State.HOLDING, Stream.HOLD, "outside geofence"
+            self._set_latch(_GEOFENCE, GEOFENCE_REASON)
+            return State.HOLDING, Stream.HOLD, GEOFENCE_REASON
         if self._alt is not None and self._alt < self.altitude - CLIMB_MARGIN_M:
             return State.INITIALISING, Stream.HOLD, "climbing"
         if not self._est_valid:
