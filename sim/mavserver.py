@@ -633,9 +633,12 @@ class Vehicle:
                 r = ap.set_custom_mode(self.t, int(p[1]))
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, us = int(p[0]), p[1]
-            # HEARTBEAT may be asked faster too (PX4 and ArduPilot both stream it per link): a
-            # companion sees a mode change sooner than the 1 Hz default shows it.
-            if mid not in self.builders:
+            # HEARTBEAT may be asked faster from ArduPilot (per link): a companion sees a mode change
+            # sooner than the 1 Hz default shows it. PX4 refuses it (COMMAND_ACK FAILED, and 1 Hz
+            # on: recorded on PX4 SITL, docs/real-firmware.md), so a takeover shows up to 1 s late.
+            if mid == M.MAVLINK_MSG_ID_HEARTBEAT and isinstance(ap, Px4):
+                r = Result(M.MAV_RESULT_FAILED)
+            elif mid not in self.builders:
                 r = Result(M.MAV_RESULT_DENIED)
             else:
                 default = self.default_intervals().get(mid, 1.0)

@@ -142,7 +142,10 @@ def test_pilot_mode_change_stops_setpoints_and_no_reengage(
     sent = sent_with_vehicle_time(r["tlog"])
     setpoints = [vt for vt, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     assert setpoints and min(setpoints) < fault_t - 5  # it was commanding before
-    assert max(setpoints) <= fault_t + 0.5, f"setpoints until {max(setpoints):.2f} s, pilot at {fault_t} s"
+    # seen at the next heartbeat: 4 Hz on ArduPilot (asked for), 1 Hz on PX4 (it refuses a faster one)
+    seen_within = 1.1 if autopilot == "px4" else 0.5
+    last = max(setpoints)
+    assert last <= fault_t + seen_within, f"setpoints until {last:.2f} s, pilot at {fault_t} s"
     mode_cmds = [m for vt, m in sent if m.get_type() == "COMMAND_LONG"
                  and m.command == mavutil.mavlink.MAV_CMD_DO_SET_MODE]
     assert mode_cmds == []  # never re-enters the mode itself

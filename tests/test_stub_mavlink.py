@@ -132,6 +132,17 @@ def test_px4_streams_default_set_at_rates(stub_factory: Callable[..., Any]) -> N
         assert v.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 
 
+def test_px4_refuses_a_heartbeat_rate_as_the_firmware_does(stub_factory: Callable[..., Any]) -> None:
+    """PX4 SITL answers a SET_MESSAGE_INTERVAL for HEARTBEAT with FAILED and stays at 1 Hz (recorded:
+    px4-slant-flight.tlog, docs/real-firmware.md); the stub did grant it, so a PX4 takeover showed
+    within 0.25 s in the e2e tests where a real PX4 shows it up to 1 s late."""
+    _, conn = stub_factory(speedup=4.0)
+    ack = command(conn, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 250_000)
+    assert ack.result == M.MAV_RESULT_FAILED
+    r = rates(conn, 2.0, min_vehicle_s=7.0)
+    assert r[(1, "HEARTBEAT", -1)] == pytest.approx(1.0, rel=0.25)
+
+
 def test_px4_message_contents(stub_factory: Callable[..., Any]) -> None:
     _, conn = stub_factory(speedup=2.0)
     hb = wait_for(conn, lambda m: m.get_type() == "HEARTBEAT", 3.0)
