@@ -183,12 +183,19 @@ def test_run_prints_steps_and_returns_0(
     assert (root / UNIT_PATH.lstrip("/")).exists()
 
 
-def test_run_rejects_invalid_yaml_with_status_2(tmp_path: Path, sources: tuple[Path, Path], capsys) -> None:
+@pytest.mark.parametrize(("text", "named"), [
+    ("link: [unclosed\n", "not valid YAML"),
+    # the service's own check, not only the YAML syntax: a file with a typo installed fine, and the
+    # service then exited 2 at boot and stayed down (found by a fresh user's walk, 2026-12-25)
+    ("guidance:\n  sped: 8\n", "guidance.sped"),
+])
+def test_run_rejects_a_bad_config_with_status_2(tmp_path: Path, sources: tuple[Path, Path], capsys,
+                                               text: str, named: str) -> None:
     _, exe = sources
     bad = tmp_path / "bad.yaml"
-    bad.write_text("link: [unclosed\n")
+    bad.write_text(text)
     assert install.run(_args(config=bad, executable=exe, root=tmp_path / "root")) == 2
-    assert "not valid YAML" in capsys.readouterr().err
+    assert named in capsys.readouterr().err
     assert not (tmp_path / "root").exists()
 
 
@@ -225,15 +232,3 @@ def test_an_image_built_with_root_gets_a_config_the_service_can_read_at_boot(
                    capture_output=True)
     st = installed.stat()
     assert (st.st_uid, st.st_gid, stat.S_IMODE(st.st_mode)) == (0, image_gid, 0o640)
-
-
-def test_run_rejects_a_config_with_a_wrong_key_with_status_2(
-        tmp_path: Path, sources: tuple[Path, Path], capsys) -> None:
-    """The service's own check, not only the YAML syntax: a file with a typo installed fine, and the
-    service then exited 2 at boot and stayed down."""
-    _, exe = sources
-    bad = tmp_path / "typo.yaml"
-    bad.write_text("guidance:\n  sped: 8\n")
-    assert install.run(_args(config=bad, executable=exe, root=tmp_path / "root")) == 2
-    assert "guidance.sped" in capsys.readouterr().err
-    assert not (tmp_path / "root").exists()
