@@ -45,9 +45,9 @@ def scenario_with(tmp: Path, faults: list[dict[str, Any]]) -> Path:
 
 
 def fly(tmp: Path, autopilot: str, *, scenario: Path = PAPER, duration: float = 30.0,
-        overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+        overrides: dict[str, Any] | None = None, speedup: float = SPEEDUP) -> dict[str, Any]:
     args = argparse.Namespace(
-        duration=duration, speedup=SPEEDUP, autopilot=autopilot, port=demo.free_udp_port(), out=str(tmp),
+        duration=duration, speedup=speedup, autopilot=autopilot, port=demo.free_udp_port(), out=str(tmp),
         json=True, scenario=str(scenario), config=str(demo.DEFAULT_CONFIG), seed=3, no_plots=True,
         config_overrides=overrides or {},
     )
@@ -98,6 +98,20 @@ def test_target_localised_and_turn_limit_holds(
     yaws = [m.yaw for _, m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     steps = [abs(math.remainder(b - a, 2 * math.pi)) for a, b in itertools.pairwise(yaws)]
     assert steps and max(steps) <= TURN_RATE * 0.1 + 1e-3
+
+
+@pytest.mark.slow
+def test_a_flight_in_real_time_on_the_monotonic_clock(tmp_path: Path) -> None:
+    """Every other flight here runs at a speed-up, so the service keeps its time on the vehicle's
+    `time_boot_ms` (time_scale != 1). On a vehicle it runs at time_scale 1 on its own monotonic
+    clock: that path flown once end to end, in real time (about 45 s), ArduPilot."""
+    r = fly(tmp_path, "ardupilot", speedup=1.0)
+    print(f"E2E final error in real time: {r['final_error_m']} m")
+    assert yaml.safe_load((tmp_path / "service.yaml").read_text())["time_scale"] == 1.0
+    assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M, r["final_error_m"]
+    assert "tracking" in r["states"] and r["ranges_accepted"] > 200
+    assert r["dropped_frames"] == 0
+    assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
 
 
 def test_tlog_reads_back_with_mavutil(px4_flight: dict[str, Any]) -> None:
