@@ -20,15 +20,18 @@ Rules that never bend:
 - A stop for stale data or link loss latches too: PX4 returns to OFFBOARD by itself when
   setpoints resume after its failsafe, so resuming is a decision (`resume_after_failsafe`).
 - A latch clears when the vehicle disarms (a new flight), on `resume_after_failsafe` for
-  failsafe latches once data is fresh again, and when the pilot selects the mode again while
-  we send nothing, shown by every heartbeat for RESELECT_CONFIRM_S (possible on ArduPilot; PX4
-  refuses OFFBOARD without setpoints).
+  failsafe latches once data is fresh again (back to a geofence latch the failsafe replaced, not
+  past it), and when the pilot selects the mode again while we send nothing, shown by every
+  heartbeat for RESELECT_CONFIRM_S (possible on ArduPilot; PX4 refuses OFFBOARD without setpoints).
 - auto_engage sends mode/arm/takeoff commands only before the first engagement of this run, and
   an earlier run's engagement of the flight still under way counts as this run's
   (`engaged_before`, from the state file the shell keeps, and the vehicle first heard armed): a
   service that systemd restarted in the air, after a pilot's takeover or after its own crash let
   the autopilot's failsafe take over, leaves the vehicle in the mode it finds, and does not arm
-  or take off again after the pilot lands it. The pilot may still select the mode.
+  or take off again after the pilot lands it. With either policy, such a flight in another mode
+  before this run has commanded it is latched as a takeover: no stream, so no PX4 hold offer,
+  which would take PX4 back out of its offboard-loss failsafe. The pilot may still select the
+  mode where the autopilot allows it (ArduPilot).
 """
 
 from __future__ import annotations
