@@ -30,6 +30,10 @@ PX4_FORCE_DISARM = 21196.0  # param2 magic of MAV_CMD_COMPONENT_ARM_DISARM
 
 M = mavlink  # short alias for the enums
 
+# What an autopilot sends only once its EKF has a position (vehicle.position_after).
+POSITION_MESSAGES = frozenset({M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                               M.MAVLINK_MSG_ID_HOME_POSITION})
+
 # PX4's offboard-API link streams these unasked (rates in Hz of vehicle time; from the fixture
 # recording of a real PX4 SITL and docs/sitl.md).
 PX4_DEFAULT_RATES: dict[int, float] = {
@@ -383,6 +387,8 @@ class Vehicle:
                         continue
                     due += interval
                     peer.next_due[mid] = due if due > t else t + interval
+                    if mid in POSITION_MESSAGES and not self._has_position():
+                        continue  # the EKF has no position yet (vehicle.position_after)
                     key = (id(link), mid)
                     if key not in cache:
                         build = self.builders.get(mid)
@@ -396,6 +402,9 @@ class Vehicle:
                                                 (tg.north, tg.east, tg.down))
             if reading is not None:
                 self._send_range(reading)
+
+    def _has_position(self) -> bool:
+        return self.t + 1e-9 >= self.scenario.vehicle.position_after
 
     def _send_range(self, r: RangeReading) -> None:
         s = self.scenario.sensor
@@ -611,7 +620,9 @@ class Vehicle:
         p7 = msg.param7 if msg.get_type() == "COMMAND_LONG" else msg.z
         after: Callable[[], None] | None = None
         ap = self.ap
-        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM and p[0] >= 0.5 and not self._has_position():
+            r = Result(M.MAV_RESULT_FAILED, "Arming denied: no position estimate yet")  # pre-arm check
+        elif cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             r = ap.arm(self.t, p[0] >= 0.5, force=abs(p[1] - PX4_FORCE_DISARM) < 0.5)
         elif cmd == M.MAV_CMD_NAV_TAKEOFF:
             alt: float | None = None

@@ -137,6 +137,10 @@ class VehicleSpec:
     range_component: int = 158  # the ranging radio's component id
     range_sensor_id: int = 7
     start_in_air: bool = False  # True: start armed and hovering at the observer altitude
+    # s of vehicle time before the autopilot's EKF has a position: until then no LOCAL_POSITION_NED,
+    # GLOBAL_POSITION_INT or HOME_POSITION, and arming is refused (real ArduPilot SITL: about 40 s
+    # from boot; PX4: a few s). The ranging radio ranges from the start.
+    position_after: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.takeoff_altitude > 0, "takeoff_altitude", "must be > 0")
@@ -145,6 +149,7 @@ class VehicleSpec:
         _check(1 <= self.system_id <= 255, "system_id", "must be in 1..255")
         _check(1 <= self.range_component <= 255, "range_component", "must be in 1..255")
         _check(0 <= self.range_sensor_id <= 255, "range_sensor_id", "must be in 0..255")
+        _check(self.position_after >= 0, "position_after", "must be >= 0")
 
 
 FaultKind = Literal["link_drop", "range_dropout", "outlier_burst", "pilot_mode", "target_manoeuvre"]

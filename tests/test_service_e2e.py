@@ -114,6 +114,30 @@ def test_a_flight_in_real_time_on_the_monotonic_clock(tmp_path: Path) -> None:
     assert 0 < r["max_abs_turn_rate_rad_s"] <= TURN_RATE * (1 + 1e-4)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_an_autopilot_without_a_position_for_its_first_seconds(autopilot: str, tmp_path: Path) -> None:
+    """Real autopilots stream no position for a while after boot (ArduPilot SITL about 40 s) and refuse
+    to arm, while the radio already ranges. Here 12 s (vehicle.position_after): the service waits in
+    standby on stale position data, counts the ranges it cannot place, keeps asking for the rates
+    (every 5 s while no position comes), and then engages and tracks as usual."""
+    data = yaml.safe_load(PAPER.read_text())
+    data["vehicle"] = {**data.get("vehicle", {}), "position_after": 12.0}
+    scenario = tmp_path / "late-position.yaml"
+    scenario.write_text(yaml.safe_dump(data))
+    r = fly(tmp_path, autopilot, scenario=scenario)
+    assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M, r["final_error_m"]
+    assert "tracking" in r["states"]
+    assert r["ranges_rejected_by_reason"].get("no position at range time", 0) >= 50  # 10 Hz for 12 s
+    sent = sent_with_vehicle_time(r["tlog"])
+    position_rate_asks = [m for _, m in sent if m.get_type() == "COMMAND_LONG"
+                          and m.command == mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+                          and int(m.param1) == mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+    assert len(position_rate_asks) >= 2, len(position_rate_asks)  # asked again while none came
+    log = Path(r["service_log"]).read_text()
+    assert "standby (position data stale)" in log
+
+
 def test_tlog_reads_back_with_mavutil(px4_flight: dict[str, Any]) -> None:
     r = px4_flight
     conn = mavutil.mavlink_connection(r["tlog"])

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from pymavlink import mavutil
 from rangeloc_sim.testing import StubProcess, free_udp_port
 
@@ -141,6 +142,26 @@ def test_px4_refuses_a_heartbeat_rate_as_the_firmware_does(stub_factory: Callabl
     assert ack.result == M.MAV_RESULT_FAILED
     r = rates(conn, 2.0, min_vehicle_s=7.0)
     assert r[(1, "HEARTBEAT", -1)] == pytest.approx(1.0, rel=0.25)
+
+
+def test_no_position_and_no_arming_until_the_ekf_has_one(stub_factory: Callable[..., Any],
+                                                         tmp_path: Path) -> None:
+    """vehicle.position_after: the real autopilots stream no position for a while after boot (ArduPilot
+    SITL about 40 s, until its EKF uses GPS: ardupilot-guided-flight.tlog) and refuse to arm; the
+    radio ranges from the start. The stub did stream positions from t = 0."""
+    data = yaml.safe_load(Path(PAPER).read_text())
+    data["vehicle"] = {**data.get("vehicle", {}), "position_after": 4.0}
+    scenario = tmp_path / "late-position.yaml"
+    scenario.write_text(yaml.safe_dump(data))
+    _, conn = stub_factory("--scenario", str(scenario), speedup=4.0)
+    early: collections.Counter[str] = collections.Counter()
+    pump(conn, 0.5, lambda m: early.update([m.get_type()]) if m.get_type() != "BAD_DATA" else None)
+    assert early["DISTANCE_SENSOR"] > 0 and early["HEARTBEAT"] > 0
+    assert not {"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "HOME_POSITION"} & set(early), early
+    assert command(conn, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_FAILED
+    first = wait_for(conn, lambda m: m.get_type() == "LOCAL_POSITION_NED", 3.0)
+    assert first.time_boot_ms >= 4000
+    assert command(conn, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
 
 
 def test_px4_message_contents(stub_factory: Callable[..., Any]) -> None:
