@@ -9,23 +9,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import socket
 import time
 from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from rangeloc_sim.testing import free_udp_port
 
 from rangeloc_mav.config import AppConfig, from_mapping
 from rangeloc_mav.mavlink.codec import MavCodec
 from rangeloc_mav.service.app import Service
 from rangeloc_mav.service.supervisor import State
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Peer(asyncio.DatagramProtocol):
@@ -51,7 +45,7 @@ def test_heartbeats_on_the_range_link_do_not_keep_a_silent_autopilot_link_up() -
     lost, failsafe, latched. Before, the range link's heartbeats kept the supervisor's link "up",
     the service stayed `tracking` and sent on (77 setpoints to the silent peer), and the stream
     would simply have been there again when the link came back."""
-    link_port, range_port = _free_port(), _free_port()
+    link_port, range_port = free_udp_port(), free_udp_port()
     cfg = from_mapping(AppConfig, {
         "link": {"url": f"udpin:127.0.0.1:{link_port}"},
         "range_link": {"url": f"udpin:127.0.0.1:{range_port}"},
