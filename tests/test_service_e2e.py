@@ -36,9 +36,11 @@ ERROR_BOUND_M = 3.0  # final estimate vs truth after 30 s: issue 15's demo bound
 TURN_RATE = 1.0  # rad/s, the paper scenario's limit (the demo takes the scenario's guidance limits)
 
 
-def scenario_with(tmp: Path, faults: list[dict[str, Any]]) -> Path:
+def scenario_with(tmp: Path, faults: list[dict[str, Any]], vehicle: dict[str, Any] | None = None) -> Path:
+    """The e2e scenario with these faults, and these `vehicle:` settings over its own."""
     data = yaml.safe_load(PAPER.read_text())
     data["faults"] = faults
+    data["vehicle"] = {**data.get("vehicle", {}), **(vehicle or {})}
     path = tmp / "scenario.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
@@ -121,10 +123,7 @@ def test_an_autopilot_without_a_position_for_its_first_seconds(autopilot: str, t
     to arm, while the radio already ranges. Here 12 s (vehicle.position_after): the service waits in
     standby on stale position data, counts the ranges it cannot place, keeps asking for the rates
     (every 5 s while no position comes), and then engages and tracks as usual."""
-    data = yaml.safe_load(PAPER.read_text())
-    data["vehicle"] = {**data.get("vehicle", {}), "position_after": 12.0}
-    scenario = tmp_path / "late-position.yaml"
-    scenario.write_text(yaml.safe_dump(data))
+    scenario = scenario_with(tmp_path, [], vehicle={"position_after": 12.0})
     r = fly(tmp_path, autopilot, scenario=scenario)
     assert r["final_error_m"] is not None and r["final_error_m"] < ERROR_BOUND_M, r["final_error_m"]
     assert "tracking" in r["states"]
