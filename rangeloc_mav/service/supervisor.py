@@ -310,8 +310,9 @@ class Supervisor:
 
     @property
     def taken_back(self) -> bool:
-        """This run started on an earlier run's flight, armed in another mode (the pilot's, or a
-        failsafe's): auto_engage sends nothing in this run, as after any engagement of its own."""
+        """This run started on an earlier run's flight and found it in another mode (the pilot's, or
+        a failsafe's) before commanding it: latched as a takeover, and auto_engage sends nothing in
+        this run, as after any engagement of its own."""
         return self._taken_back
 
     @property
